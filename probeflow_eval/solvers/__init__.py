@@ -1,0 +1,41 @@
+"""Flow-matching ODE solvers: batched, per-sample step counts, honest NFE accounting.
+
+>>> from probeflow_eval.solvers import make_solver
+>>> solver = make_solver("probeflow:epsilon=0.008")
+>>> out = solver.solve(velocity, x0, cond)      # out.x1, out.nfe, out.steps, out.similarity
+
+A new solver is one small class in its own file, registered with ``@register_solver("name")``, plus its
+import line below.
+"""
+
+from probeflow_eval.solvers._base import NonFiniteVelocityError, OptionInfo, Solver, SolverOutput, Velocity
+from probeflow_eval.solvers._registry import SOLVERS, list_solvers, make_solver, parse_spec, register_solver
+
+# Registration happens on import; one line per solver.
+from probeflow_eval.solvers.euler import EulerSolver
+from probeflow_eval.solvers.heun import HeunSolver
+from probeflow_eval.solvers.midpoint import MidpointSolver
+from probeflow_eval.solvers.rk4 import RK4Solver
+from probeflow_eval.solvers.ab2 import AB2Solver
+from probeflow_eval.solvers.rk45 import RK45Solver
+from probeflow_eval.solvers.probeflow import ProbeFlowSolver
+
+__all__ = [
+    "SOLVERS",
+    "AB2Solver",
+    "EulerSolver",
+    "HeunSolver",
+    "MidpointSolver",
+    "NonFiniteVelocityError",
+    "OptionInfo",
+    "ProbeFlowSolver",
+    "RK45Solver",
+    "RK4Solver",
+    "Solver",
+    "SolverOutput",
+    "Velocity",
+    "list_solvers",
+    "make_solver",
+    "parse_spec",
+    "register_solver",
+]

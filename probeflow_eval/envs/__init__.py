@@ -1,0 +1,74 @@
+"""Robot-manipulation suites behind one normalised Gymnasium interface.
+
+>>> from probeflow_eval.envs import make_env, resolve_tasks
+>>> env = make_env("metaworld_mt50", "reach-v3", seed=0)
+>>> obs, info = env.reset()          # obs["state"]: float32 (39,); info["instruction"]: "reach the goal position"
+>>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())   # info["is_success"]
+>>> resolve_tasks("metaworld_mt50", "mt10,hard")
+
+Every suite gives: a ``Dict`` observation with ``state`` (float32) and, with ``pixels=True``, ``pixels``
+(uint8 H x W x 3); actions in a float32 ``Box(-1, 1)`` (clipped); ``info["is_success"]`` and
+``info["instruction"]`` (also ``env.instruction``); termination at success (``terminate_on_success``) and
+truncation at ``max_episode_steps``; ``reset(seed=s)`` fixes the scene.
+
+A new suite is a ``Suite`` subclass in its own module plus one loader below, registered with
+``@register_suite("name")``; the loader imports the module, so simulators load only when a suite is used.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from probeflow_eval.envs._suite import (
+    ALL,
+    SUITES,
+    MissingDependencyError,
+    Suite,
+    get_suite,
+    register_suite,
+    require,
+)
+
+if TYPE_CHECKING:
+    import gymnasium
+
+
+@register_suite("metaworld_mt50")
+def _metaworld_mt50() -> Suite:
+    require("gymnasium", extra="metaworld")  # the wrapper module subclasses gymnasium.Env
+    from probeflow_eval.envs.metaworld import MetaWorldSuite
+
+    return MetaWorldSuite()
+
+
+def list_suites() -> list[str]:
+    return SUITES.names()
+
+
+def list_tasks(suite: str) -> list[str]:
+    return get_suite(suite).tasks()
+
+
+def resolve_tasks(suite: str, selection: str) -> list[str]:
+    """``"all"``, a group name (e.g. ``"mt10"``, ``"hard"``) or a comma list of tasks and groups -> tasks."""
+    return get_suite(suite).resolve(selection)
+
+
+def make_env(suite: str, task: str, seed: int | None = None, **options: Any) -> gymnasium.Env:
+    """Build ``task`` of ``suite``; ``seed`` seeds the first ``reset()`` that is not given one."""
+    return get_suite(suite).make(task, seed=seed, **options)
+
+
+__all__ = [
+    "ALL",
+    "SUITES",
+    "MissingDependencyError",
+    "Suite",
+    "get_suite",
+    "list_suites",
+    "list_tasks",
+    "make_env",
+    "register_suite",
+    "require",
+    "resolve_tasks",
+]

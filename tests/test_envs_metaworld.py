@@ -1,0 +1,368 @@
+"""The env-suite layer and the MetaWorld MT50 wrapper: interface, seeding, episode ends, errors."""
+
+from __future__ import annotations
+
+import inspect
+import os
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from probeflow_eval.envs import (
+    SUITES,
+    MissingDependencyError,
+    get_suite,
+    list_suites,
+    list_tasks,
+    make_env,
+    resolve_tasks,
+)
+
+SUITE = "metaworld_mt50"
+ACTIONS = np.random.default_rng(0).uniform(-1.5, 1.5, size=(40, 4)).astype(np.float32)  # some out of the box
+
+
+def _mt50_tasks() -> list[str]:
+    try:
+        return list_tasks(SUITE)
+    except MissingDependencyError:  # collected without the [metaworld] extra; the sim tests skip
+        return []
+
+
+def rollout(env, seed: int | None, actions=ACTIONS) -> np.ndarray:
+    """States from reset(seed) through a fixed action sequence, stacked."""
+    obs, _ = env.reset(seed=seed)
+    states = [obs["state"]]
+    for action in actions:
+        obs, *_ = env.step(action)
+        states.append(obs["state"])
+    return np.stack(states)
+
+
+# ---- suite layer (no simulator needed beyond gymnasium) -------------------------------------------------------
+
+
+def test_registry_lists_metaworld():
+    assert "metaworld_mt50" in list_suites()
+
+
+@pytest.mark.parametrize("name", SUITES.names())
+def test_every_suite_is_consistent(name):
+    pytest.importorskip("gymnasium")
+    suite = get_suite(name)
+    tasks = suite.tasks()
+    assert suite.name == name
+    assert len(tasks) == len(set(tasks)) > 0
+    for group, members in suite.groups().items():
+        assert group not in tasks, f"group {group!r} shadows a task"
+        assert members and set(members) <= set(tasks), group
+    assert all(suite.instruction(t).strip() for t in tasks)
+
+
+def test_list_tasks_has_50_unique_v3_names():
+    pytest.importorskip("gymnasium")
+    tasks = list_tasks(SUITE)
+    assert len(tasks) == len(set(tasks)) == 50
+    assert all(t.endswith("-v3") for t in tasks)
+
+
+def test_task_names_and_mt10_match_installed_metaworld():
+    pytest.importorskip("metaworld")
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS, MT10_V3
+    from metaworld.policies import ENV_POLICY_MAP
+
+    assert list_tasks(SUITE) == list(ALL_V3_ENVIRONMENTS)
+    assert resolve_tasks(SUITE, "mt10") == list(MT10_V3)
+    assert set(ENV_POLICY_MAP) == set(list_tasks(SUITE))
+
+
+def test_difficulty_groups_partition_mt50():
+    pytest.importorskip("gymnasium")
+    groups = get_suite(SUITE).groups()
+    levels = [groups[k] for k in ("easy", "medium", "hard", "very_hard")]
+    assert [len(g) for g in levels] == [28, 11, 6, 5]
+    assert sorted(sum(levels, [])) == sorted(list_tasks(SUITE))
+
+
+def test_resolve_tasks():
+    pytest.importorskip("gymnasium")
+    assert resolve_tasks(SUITE, "all") == list_tasks(SUITE)
+    assert resolve_tasks(SUITE, "mt50") == list_tasks(SUITE)
+    assert resolve_tasks(SUITE, "very_hard") == get_suite(SUITE).groups()["very_hard"]
+    assert resolve_tasks(SUITE, " push-v3 , reach-v3,push-v3") == ["push-v3", "reach-v3"]
+    mixed = resolve_tasks(SUITE, "reach-v3,hard")
+    assert mixed[0] == "reach-v3" and "assembly-v3" in mixed and len(mixed) == 7
+
+
+@pytest.mark.parametrize("selection", ["", "  ", "reach-v2", "reach-v3,,push-v3", "MT10"])
+def test_resolve_tasks_rejects_bad_selections(selection):
+    pytest.importorskip("gymnasium")
+    with pytest.raises(ValueError, match="expected|selection"):
+        resolve_tasks(SUITE, selection)
+
+
+def test_unknown_suite_names_the_valid_ones():
+    with pytest.raises(ValueError, match=r"metaworld_mt50.*did you mean 'metaworld_mt50'"):
+        make_env("metaworld_mt5", "reach-v3")
+
+
+def test_unknown_task_suggests_the_close_one():
+    pytest.importorskip("gymnasium")
+    with pytest.raises(ValueError, match=r"did you mean 'reach-v3'"):
+        make_env(SUITE, "reach-v2")
+
+
+@pytest.mark.parametrize(
+    "options, match",
+    [
+        ({"pixel": True}, "did you mean 'pixels'"),
+        ({"camera": "front"}, "camera must be one of"),
+        ({"image_size": 0}, "image_size"),
+        ({"image_size": (64, 64, 3)}, "image_size"),
+        ({"max_episode_steps": 0}, "max_episode_steps"),
+        ({"terminate_on_success": "yes"}, "terminate_on_success"),
+        ({"render_mode": "human"}, "render_mode"),
+    ],
+)
+def test_bad_options_are_errors(options, match):
+    pytest.importorskip("metaworld")
+    with pytest.raises(ValueError, match=match):
+        make_env(SUITE, "reach-v3", **options)
+
+
+def test_bad_seed_is_an_error():
+    pytest.importorskip("metaworld")
+    with pytest.raises(ValueError, match="seed"):
+        make_env(SUITE, "reach-v3", seed=-1)
+
+
+def test_missing_gymnasium_names_the_extra(monkeypatch):
+    from probeflow_eval.envs import _suite
+
+    monkeypatch.setattr(_suite, "_loaded", {})  # forget the loaded suite so its loader runs again
+    monkeypatch.setitem(sys.modules, "gymnasium", None)  # makes `import gymnasium` fail
+    assert "metaworld_mt50" in list_suites()  # listing suites imports no simulator
+    with pytest.raises(MissingDependencyError, match=r"pip install 'probeflow-eval\[metaworld\]'"):
+        list_tasks(SUITE)
+
+
+def test_missing_metaworld_names_the_extra(monkeypatch):
+    pytest.importorskip("gymnasium")
+    monkeypatch.setitem(sys.modules, "metaworld", None)
+    with pytest.raises(MissingDependencyError, match=r"pip install 'probeflow-eval\[metaworld\]'"):
+        make_env(SUITE, "reach-v3")
+
+
+def test_options_doc_matches_the_constructor():
+    pytest.importorskip("gymnasium")
+    from probeflow_eval.envs.metaworld import MetaWorldEnv, MetaWorldSuite
+
+    params = inspect.signature(MetaWorldEnv.__init__).parameters.values()
+    keywords = {p.name for p in params if p.kind is p.KEYWORD_ONLY} - {"seed"}
+    assert keywords == set(MetaWorldSuite.options)
+
+
+# ---- the simulator ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def env():
+    pytest.importorskip("metaworld")
+    env = make_env(SUITE, "pick-place-v3", seed=0)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    pytest.importorskip("metaworld")
+    env = make_env(SUITE, "reach-v3", max_episode_steps=5)
+    yield env
+    env.close()
+
+
+@pytest.mark.sim
+def test_passes_gymnasium_env_checker(env):
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the checker reports most problems as warnings
+        # MetaWorld leaves object slots of its state unbounded; that is its real space, not a bug.
+        warnings.filterwarnings("ignore", message=".*Box observation space m..imum value is -?infinity")
+        check_env(env, skip_render_check=True)
+
+
+@pytest.mark.sim
+def test_interface(env):
+    obs, info = env.reset(seed=1)
+    assert set(obs) == {"state"} and obs["state"].dtype == np.float32 and obs["state"].shape == (39,)
+    assert env.observation_space.contains(obs)
+    assert info == {"is_success": False, "instruction": env.instruction}
+    assert env.instruction == "pick up the puck and place it at the goal"
+    obs, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+    assert env.observation_space.contains(obs) and isinstance(reward, float)
+    assert info["is_success"] is False and info["instruction"] == env.instruction
+    assert np.any(obs["state"][-3:] != 0), "the goal must be observable (MT setting)"
+
+
+@pytest.mark.sim
+def test_same_seed_same_scene_and_trajectory(env):
+    first = rollout(env, seed=3)
+    rollout(env, seed=4)  # an episode in between must leave no trace
+    env.reset()
+    again = rollout(env, seed=3)
+    np.testing.assert_array_equal(first, again)
+
+
+@pytest.mark.sim
+def test_different_seeds_move_object_and_goal(env):
+    a, b = env.reset(seed=10)[0]["state"], env.reset(seed=11)[0]["state"]
+    assert not np.array_equal(a[4:7], b[4:7]), "object position"
+    assert not np.array_equal(a[-3:], b[-3:]), "goal position"
+
+
+@pytest.mark.sim
+def test_seedless_resets_continue_the_env_rng(env):
+    starts = [env.reset(seed=5)[0]["state"]] + [env.reset()[0]["state"] for _ in range(2)]
+    assert not np.array_equal(starts[0], starts[1]) and not np.array_equal(starts[1], starts[2])
+    replay = [env.reset(seed=5)[0]["state"]] + [env.reset()[0]["state"] for _ in range(2)]
+    np.testing.assert_array_equal(np.stack(starts), np.stack(replay))
+
+
+@pytest.mark.sim
+def test_make_env_seed_sets_the_first_reset():
+    pytest.importorskip("metaworld")
+    seeded, other = make_env(SUITE, "push-v3", seed=21), make_env(SUITE, "push-v3")
+    try:
+        np.testing.assert_array_equal(seeded.reset()[0]["state"], other.reset(seed=21)[0]["state"])
+        assert not np.array_equal(seeded.reset()[0]["state"], other.reset(seed=21)[0]["state"])
+    finally:
+        seeded.close()
+        other.close()
+
+
+@pytest.mark.sim
+def test_global_numpy_rng_untouched(env):
+    np.random.seed(123)
+    before = np.random.get_state()
+    rollout(env, seed=None, actions=ACTIONS[:10])
+    rollout(env, seed=7, actions=ACTIONS[:10])
+    after = np.random.get_state()
+    assert before[0] == after[0] and before[2:] == after[2:]
+    np.testing.assert_array_equal(before[1], after[1])
+
+
+@pytest.mark.sim
+def test_actions_are_clipped_into_the_box(env):
+    big = np.array([5.0, -5.0, 5.0, 5.0], np.float32)
+    np.testing.assert_array_equal(rollout(env, 2, [big] * 3), rollout(env, 2, [np.clip(big, -1, 1)] * 3))
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("action", [np.zeros(3), np.zeros((1, 4)), np.array([0, 0, np.nan, 0])])
+def test_malformed_actions_are_errors(env, action):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(action)
+
+
+@pytest.mark.sim
+def test_truncates_at_max_episode_steps(short_env):
+    from gymnasium.error import ResetNeeded
+
+    short_env.reset(seed=0)
+    ends = [short_env.step(np.zeros(4, np.float32))[2:4] for _ in range(5)]
+    assert ends == [(False, False)] * 4 + [(False, True)]
+    with pytest.raises(ResetNeeded):
+        short_env.step(np.zeros(4, np.float32))
+    short_env.reset()
+    assert short_env.step(np.zeros(4, np.float32))[3] is False
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("task", _mt50_tasks())
+def test_every_task_builds_seeds_and_steps(task):
+    pytest.importorskip("metaworld")
+    env = make_env(SUITE, task, max_episode_steps=3)
+    try:
+        first = rollout(env, seed=0, actions=ACTIONS[:3])
+        rollout(env, seed=1, actions=ACTIONS[:3])
+        np.testing.assert_array_equal(first, rollout(env, seed=0, actions=ACTIONS[:3]))
+        assert env.observation_space.contains(env.reset(seed=2)[0])
+        assert not np.array_equal(first[0], env.reset(seed=1)[0]["state"]), "seeds must change the scene"
+        assert env.instruction == get_suite(SUITE).instruction(task)
+    finally:
+        env.close()
+
+
+def _expert_episode(env, seed: int) -> list[tuple[bool, bool, bool]]:
+    from probeflow_eval.envs.metaworld import expert_policy
+
+    policy = expert_policy(env.task)
+    obs, _ = env.reset(seed=seed)
+    ends, done = [], False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # metaworld's policies warn about their own gains
+        while not done:
+            obs, _, terminated, truncated, info = env.step(policy.get_action(obs["state"]))
+            ends.append((info["is_success"], terminated, truncated))
+            done = terminated or truncated
+    return ends
+
+
+@pytest.mark.sim
+def test_expert_solves_reach_and_episode_ends_at_success():
+    pytest.importorskip("metaworld")
+    env = make_env(SUITE, "reach-v3", seed=0)
+    try:
+        ends = _expert_episode(env, seed=0)
+        assert ends[-1] == (True, True, False) and len(ends) < 500
+        assert not any(success for success, _, _ in ends[:-1])
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_without_terminate_on_success_runs_to_the_limit():
+    pytest.importorskip("metaworld")
+    env = make_env(SUITE, "reach-v3", terminate_on_success=False, max_episode_steps=150)
+    try:
+        ends = _expert_episode(env, seed=0)
+        assert len(ends) == 150 and ends[-1][1:] == (False, True)
+        assert any(success for success, _, _ in ends) and not any(term for _, term, _ in ends)
+    finally:
+        env.close()
+
+
+def _offscreen_gl_works() -> bool:
+    """Whether Gymnasium's MuJoCo renderer (the one metaworld uses) can open an offscreen GL context here."""
+    os.environ.setdefault("MUJOCO_GL", "egl")  # as the wrapper does; the renderer reads it when it is built
+    import mujoco
+    from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
+
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></worldbody></mujoco>")
+    try:
+        OffScreenViewer(model, mujoco.MjData(model), 8, 8).close()
+    except Exception:  # no EGL/OSMesa on this machine: the failure types vary by GL backend
+        return False
+    return True
+
+
+@pytest.mark.sim
+def test_pixels_are_upright_uint8_images():
+    pytest.importorskip("metaworld")
+    if not _offscreen_gl_works():
+        pytest.skip(f"no offscreen rendering with MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
+    env = make_env(SUITE, "reach-v3", seed=0, pixels=True, image_size=(48, 64), render_mode="rgb_array")
+    try:
+        obs, _ = env.reset()
+        assert obs["pixels"].shape == (48, 64, 3) and obs["pixels"].dtype == np.uint8
+        assert env.observation_space.contains(obs)
+        np.testing.assert_array_equal(env.render(), obs["pixels"])
+        # corner2 looks down on the table: the grey floor/wall is at the top, the wooden table below.
+        top, bottom = obs["pixels"][:8].astype(float), obs["pixels"][-8:].astype(float)
+        assert top.std(axis=-1).mean() < bottom.std(axis=-1).mean()
+    finally:
+        env.close()

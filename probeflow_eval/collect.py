@@ -1,0 +1,122 @@
+"""Roll out scripted experts into a demonstration dataset (format: ``probeflow_eval.data``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
+from probeflow_eval.experts import EXPERT_STYLES, make_expert
+
+#: Demonstrations use env seeds from here on; evaluation seeds stay below it, so no test scene is a demo scene.
+DEMO_SEED_BASE = 100_000
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    suite: str
+    tasks: tuple[str, ...]
+    episodes: int = 50
+    style: str = "via_point"
+    seed: int = 0
+    max_episode_steps: int = 500
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        if not self.tasks:
+            raise ValueError("tasks must name at least one task")
+        EXPERT_STYLES.get(self.style)  # unknown style -> the list of valid ones
+
+
+def env_seed(config: CollectConfig, episode: int) -> int:
+    return DEMO_SEED_BASE + config.seed * 10_000 + episode
+
+
+def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], None] | None = None) -> TaskDemos:
+    from probeflow_eval.envs import make_env
+
+    env = make_env(config.suite, task, max_episode_steps=config.max_episode_steps)
+    expert = make_expert(config.style, config.suite, task)
+    states, actions, ends, success, modes, seeds = [], [], [], [], [], []
+    try:
+        for episode in range(config.episodes):
+            seed = env_seed(config, episode)
+            obs, info = env.reset(seed=seed)
+            expert.reset(obs["state"], episode)
+            ok = False
+            while True:
+                action = np.clip(expert.get_action(obs["state"]), env.action_space.low, env.action_space.high)
+                states.append(obs["state"])
+                actions.append(action.astype(np.float32))
+                obs, _, terminated, truncated, info = env.step(action)
+                ok = ok or bool(info["is_success"])
+                if terminated or truncated:
+                    break
+            ends.append(len(states))
+            success.append(ok)
+            modes.append(expert.mode)
+            seeds.append(seed)
+            if on_episode is not None:
+                on_episode(ok)
+    finally:
+        env.close()
+    return TaskDemos(
+        task=task,
+        state=np.stack(states).astype(np.float32),
+        action=np.stack(actions).astype(np.float32),
+        episode_ends=np.asarray(ends, dtype=np.int64),
+        success=np.asarray(success, dtype=bool),
+        mode=np.asarray(modes, dtype=np.int64),
+        seed=np.asarray(seeds, dtype=np.int64),
+    )
+
+
+def collect(config: CollectConfig, out: str | Path, command: str = "", progress: bool = True) -> dict[str, float]:
+    """Collect every task into ``out``; returns the expert success rate per task."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rates: dict[str, float] = {}
+    started = time.time()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[sr]}"),
+                  TimeRemainingColumn(), disable=not progress) as bar:
+        for task in config.tasks:
+            done = {"n": 0, "ok": 0}
+            handle = bar.add_task(task, total=config.episodes, sr="")
+
+            def tick(ok: bool, handle=handle, done=done) -> None:
+                done["n"] += 1
+                done["ok"] += ok
+                bar.update(handle, advance=1, sr=f"expert success {done['ok']}/{done['n']}")
+
+            demos = collect_task(config, task, tick)
+            write_task_demos(out, demos)
+            rates[task] = float(demos.success.mean())
+    first = next(iter(rates))
+    state_dim = int(np.load(out / f"{first}.npz")["state"].shape[1])
+    action_dim = int(np.load(out / f"{first}.npz")["action"].shape[1])
+    style = EXPERT_STYLES.get(config.style)
+    write_meta(out, {
+        "suite": config.suite,
+        "tasks": list(config.tasks),
+        "state_dim": state_dim,
+        "action_dim": action_dim,
+        "episodes_per_task": config.episodes,
+        "expert_style": config.style,
+        "multimodality": {"style": config.style, "modes": style.n_modes, "doc": (style.__doc__ or "").strip()},
+        "expert_success": rates,
+        "seed": config.seed,
+        "env_seed_base": DEMO_SEED_BASE,
+        "max_episode_steps": config.max_episode_steps,
+        "command": command,
+        "seconds": round(time.time() - started, 1),
+    })
+    return rates

@@ -4,6 +4,8 @@ import dataclasses
 from typing import Any
 
 import torch
+from torchdiffeq import odeint  # imported here, not lazily: a first import under inference_mode makes its
+# tableau tensors inference tensors, which later breaks gradient-enabled solves
 
 from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, checked_velocity, option, require, time_dtype
 from probeflow_eval.solvers._registry import register_solver
@@ -64,8 +66,6 @@ class RK45Solver(Solver):
         )
 
     def _solve_shared(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
-        from torchdiffeq import odeint
-
         field = _CountedField(velocity, cond, self.name)
         t = torch.tensor([0.0, 1.0], dtype=time_dtype(x0), device=x0.device)
         # step_t makes the last step land on t = 1 instead of stepping past it and interpolating back:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -35,6 +36,67 @@ def solvers_command() -> None:
         )
         table.add_row(name, cls.summary(), opts)
     Console().print(table)
+
+
+@app.command("train")
+def train_command(
+    data: Path = typer.Option(..., "--data", help="demonstration dataset directory (from `probeflow-eval collect`)"),
+    out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
+    tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks to train on (default: all)"),
+    steps: int | None = typer.Option(None, "--steps", help="optimiser iterations"),
+    seed: int | None = typer.Option(None, "--seed", help="seed for weights, batches and noise"),
+    horizon: int | None = typer.Option(None, "--horizon", help="action chunk length H"),
+    n_action_steps: int | None = typer.Option(None, "--n-action-steps", help="actions executed per chunk K"),
+    arch: str | None = typer.Option(None, "--arch", help="velocity head: film_mlp or dit"),
+    width: int | None = typer.Option(None, "--width", help="head and encoder width"),
+    blocks: int | None = typer.Option(None, "--blocks", help="residual blocks (film_mlp) or layers (dit)"),
+    batch_size: int | None = typer.Option(None, "--batch-size"),
+    lr: float | None = typer.Option(None, "--lr", help="peak AdamW learning rate (cosine decay)"),
+    weight_decay: float | None = typer.Option(None, "--weight-decay"),
+    warmup_steps: int | None = typer.Option(None, "--warmup-steps"),
+    grad_clip: float | None = typer.Option(None, "--grad-clip", help="max gradient norm; 0 disables"),
+    t_sampling: str | None = typer.Option(None, "--t-sampling", help="uniform, beta or logit_normal"),
+    use_task_id: bool | None = typer.Option(None, "--task-id/--no-task-id", help="learned task embedding"),
+    device: str | None = typer.Option(None, "--device", help="torch device, e.g. cpu or cuda"),
+    threads: int = typer.Option(1, "--threads", help="torch CPU threads"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar with the loss"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out"),
+) -> None:
+    """Train a flow-matching policy on demonstrations and save a checkpoint. Unset options take TrainConfig's defaults."""
+    options = dict(
+        steps=steps, seed=seed, horizon=horizon, n_action_steps=n_action_steps, arch=arch, width=width,
+        blocks=blocks, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps,
+        grad_clip=grad_clip, t_sampling=t_sampling, use_task_id=use_task_id, device=device,
+    )
+    try:
+        if threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {threads}")
+        import torch
+
+        from probeflow_eval.policies import TrainConfig, set_single_thread, train_policy
+
+        if threads == 1:
+            set_single_thread()
+        else:
+            torch.set_num_threads(threads)
+        task_list = None if tasks is None else tuple(t.strip() for t in tasks.split(","))
+        if task_list is not None and not all(task_list):
+            raise ValueError(f"--tasks must be comma-separated task names, got {tasks!r}")
+        config = TrainConfig(tasks=task_list, progress=progress, **{k: v for k, v in options.items() if v is not None})
+        path = train_policy(data, out, config, overwrite=overwrite)
+    except (ValueError, FileNotFoundError) as err:
+        typer.echo(f"error: {' '.join(str(err).split())}", err=True)
+        raise typer.Exit(2) from None
+    except FloatingPointError as err:  # diverged: not bad input, but still one line
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(1) from None
+    import json
+
+    summary = json.loads((path / "config.json").read_text())["training"]
+    Console().print(
+        f"saved {path}: train loss {summary['initial_train_loss']:.4f} -> {summary['final_train_loss']:.4f} "
+        f"({summary['steps_per_s']} steps/s, {summary['examples']} examples)"
+    )
 
 
 def _show(value: object) -> str:

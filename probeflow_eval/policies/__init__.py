@@ -1,0 +1,94 @@
+"""Flow-matching policies: the model contract, the policy adapter, reference models, training, checkpoints.
+
+>>> from probeflow_eval.policies import load_policy, set_single_thread
+>>> set_single_thread()
+>>> policy = load_policy("checkpoints/reach", solver="probeflow")   # a directory, or a bundled name
+>>> policy.reset(seed=0, task="reach-v3")
+>>> action = policy.act(obs)                                         # float32 [A]; replans every K steps
+>>> policy.chunk_stats[-1]                                           # encoder_ms, solver_ms, total_ms, nfe, ...
+
+The contract
+------------
+Any flow-matching model can be wrapped by :class:`FlowPolicy` if it satisfies :class:`FlowModel`:
+
+- ``encode(obs: dict[str, Tensor]) -> cond``, once per chunk. ``cond`` is a tensor or a nested
+  dict/list/tuple of tensors, each with a leading batch dim. ``obs`` keys:
+
+  - ``state``: float32 ``[B, S]`` (standardised first when the policy has a :class:`Normalizer`);
+  - ``pixels`` (optional): uint8 ``[B, H, W, 3]``;
+  - ``task_index`` (optional): int64 ``[B]``, the task's position in the policy's task list.
+
+- ``velocity(x, t, cond) -> v``, once per solver step: ``x`` and ``v`` are ``[B, horizon, action_dim]``
+  (actions scaled to [-1, 1] when the policy has a normaliser), ``t`` a float tensor ``[B]`` with
+  0 = noise and 1 = action. Solvers may pass a prefix or a reordering of the batch rows, with ``cond``
+  sliced to match.
+- attributes ``horizon: int`` and ``action_dim: int``.
+
+Optional extras the policy uses when present: ``example_obs(batch)`` (for :meth:`FlowPolicy.warmup`) and
+``requires_task_index`` (fail early when no task is set). A model that is an ``nn.Module`` is put in eval
+mode and its parameters' device is used.
+
+The policy draws the initial noise ``x0 ~ N(0, I)`` on the CPU from a private generator seeded by
+``reset(seed)``, so one seed gives the same noise for every solver and every device. Work runs under
+``torch.inference_mode()``; times are synced on CUDA.
+"""
+
+from probeflow_eval.policies._protocol import Cond, FlowModel
+from probeflow_eval.policies._timing import clock, set_single_thread
+from probeflow_eval.policies.checkpoint import (
+    PolicyConfig,
+    bundled_policies,
+    load_checkpoint,
+    load_policy,
+    policies_dir,
+    save_policy,
+)
+from probeflow_eval.policies.flow_policy import ChunkStats, FlowPolicy
+from probeflow_eval.policies.models import (
+    ARCHITECTURES,
+    DiTConfig,
+    DiTHead,
+    EncoderConfig,
+    FiLMMLPConfig,
+    FiLMMLPHead,
+    ImageEncoder,
+    ModelConfig,
+    ReferenceFlowModel,
+    StateEncoder,
+    build_model,
+    count_params,
+    register_architecture,
+)
+from probeflow_eval.policies.normalizer import Normalizer
+from probeflow_eval.policies.train import TrainConfig, train_policy
+
+__all__ = [
+    "ARCHITECTURES",
+    "ChunkStats",
+    "Cond",
+    "DiTConfig",
+    "DiTHead",
+    "EncoderConfig",
+    "FiLMMLPConfig",
+    "FiLMMLPHead",
+    "FlowModel",
+    "FlowPolicy",
+    "ImageEncoder",
+    "ModelConfig",
+    "Normalizer",
+    "PolicyConfig",
+    "ReferenceFlowModel",
+    "StateEncoder",
+    "TrainConfig",
+    "build_model",
+    "bundled_policies",
+    "clock",
+    "count_params",
+    "load_checkpoint",
+    "load_policy",
+    "policies_dir",
+    "register_architecture",
+    "save_policy",
+    "set_single_thread",
+    "train_policy",
+]

@@ -1,0 +1,202 @@
+"""Checkpoints: a directory with ``model.safetensors`` (weights + normaliser) and ``config.json``. No pickle.
+
+Bundled policies live in the top-level ``policies/<name>/`` folder of the repository (or
+``$PROBEFLOW_POLICIES_DIR``), each with config.json, model.safetensors and MODEL_CARD.md, and load by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import probeflow_eval
+from probeflow_eval.policies.flow_policy import FlowPolicy, SolverLike
+from probeflow_eval.policies.models import ModelConfig, ReferenceFlowModel, build_model
+from probeflow_eval.policies.normalizer import Normalizer
+from probeflow_eval.registry import Registry
+
+FORMAT = "probeflow-policy/1"
+WEIGHTS, CONFIG, CARD = "model.safetensors", "config.json", "MODEL_CARD.md"
+ENV_DIR = "PROBEFLOW_POLICIES_DIR"
+_MODEL_PREFIX = "model."
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """What config.json holds besides the format tag, the package version and the dims derived from ``model``."""
+
+    model: ModelConfig
+    tasks: tuple[str, ...] = ()  #: task_index order; () = task-agnostic
+    n_action_steps: int = 8
+    train: dict[str, Any] | None = None  #: the TrainConfig, as a dict
+    dataset: dict[str, Any] | None = None  #: summary of the dataset's meta.json
+    training: dict[str, Any] | None = None  #: losses, time, example counts
+
+    def to_json(self) -> dict[str, Any]:
+        head = self.model.head
+        return {
+            "format": FORMAT,
+            "package_version": probeflow_eval.__version__,
+            "state_dim": self.model.encoder.state_dim,
+            "action_dim": head.action_dim,
+            "horizon": head.horizon,
+            "n_action_steps": self.n_action_steps,
+            "tasks": list(self.tasks),
+            "model": self.model.to_dict(),
+            "train": self.train,
+            "dataset": self.dataset,
+            "training": self.training,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> PolicyConfig:
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            got = data.get("format") if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"expected a config.json of format {FORMAT!r}, got {got!r}")
+        model = ModelConfig.from_dict(data["model"])
+        for key, value in (("state_dim", model.encoder.state_dim), ("action_dim", model.head.action_dim), ("horizon", model.head.horizon)):
+            if data.get(key) != value:
+                raise ValueError(f"config.json says {key}={data.get(key)!r} but its model config has {value}")
+        return cls(
+            model=model,
+            tasks=tuple(data.get("tasks") or ()),
+            n_action_steps=int(data["n_action_steps"]),
+            train=data.get("train"),
+            dataset=data.get("dataset"),
+            training=data.get("training"),
+        )
+
+
+def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: PolicyConfig, path: str | Path) -> Path:
+    """Write ``model.safetensors`` and ``config.json`` into the directory ``path`` (created if needed)."""
+    from safetensors.torch import save_file
+
+    if not isinstance(model, ReferenceFlowModel):
+        raise ValueError(f"save_policy stores ReferenceFlowModel weights, got {type(model).__name__}")
+    if model.config != config.model:
+        raise ValueError("config.model does not match the model's own config")
+    if (normalizer.state_dim, normalizer.action_dim) != (model.state_dim, model.action_dim):
+        raise ValueError(
+            f"normalizer dims (state {normalizer.state_dim}, action {normalizer.action_dim}) do not match the model "
+            f"(state {model.state_dim}, action {model.action_dim})"
+        )
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    tensors = {_MODEL_PREFIX + k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tensors.update(normalizer.tensors())
+    tmp = path / (WEIGHTS + ".tmp")
+    save_file(tensors, str(tmp), metadata={"format": FORMAT})
+    os.replace(tmp, path / WEIGHTS)
+    tmp = path / (CONFIG + ".tmp")
+    tmp.write_text(json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path / CONFIG)
+    return path
+
+
+def load_checkpoint(path_or_name: str | Path, device: str | torch.device = "cpu") -> tuple[ReferenceFlowModel, Normalizer, PolicyConfig]:
+    """The model (in eval mode, on ``device``), its normaliser and its config."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    check_device(device)
+    path = resolve_checkpoint(path_or_name)
+    try:
+        config = PolicyConfig.from_json(json.loads((path / CONFIG).read_text()))
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{path / CONFIG} is not a valid policy config: {err!r}") from None
+    try:
+        tensors = load_file(str(path / WEIGHTS), device="cpu")
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"{path / WEIGHTS} is not a readable safetensors file: {err}") from None
+    normalizer = Normalizer.from_tensors(tensors)
+    dims = (config.model.encoder.state_dim, config.model.head.action_dim)
+    if (normalizer.state_dim, normalizer.action_dim) != dims:
+        raise ValueError(f"{path / WEIGHTS}: normalizer dims {(normalizer.state_dim, normalizer.action_dim)} != config {dims}")
+    weights = {k[len(_MODEL_PREFIX):]: v for k, v in tensors.items() if k.startswith(_MODEL_PREFIX)}
+    model = build_model(config.model)
+    try:
+        model.load_state_dict(weights, strict=True)
+    except RuntimeError as err:
+        raise ValueError(f"{path / WEIGHTS} does not fit its config.json: {err}") from None
+    return model.to(device).eval(), normalizer, config
+
+
+def load_policy(
+    path_or_name: str | Path,
+    solver: SolverLike = "euler:n=10",
+    device: str | torch.device = "cpu",
+    *,
+    n_action_steps: int | None = None,
+) -> FlowPolicy:
+    """A :class:`FlowPolicy` from a checkpoint directory or the name of a bundled policy.
+
+    ``n_action_steps`` overrides the value the policy was trained with.
+    """
+    model, normalizer, config = load_checkpoint(path_or_name, device)
+    return FlowPolicy(
+        model,
+        solver,
+        normalizer=normalizer,
+        n_action_steps=config.n_action_steps if n_action_steps is None else n_action_steps,
+        tasks=config.tasks,
+        device=device,
+    )
+
+
+def check_device(device: str | torch.device) -> None:
+    """A usable torch device, or a ValueError saying why not (before any work starts)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device must be a torch device like 'cpu' or 'cuda:0', got {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asked for, but CUDA is not available here")
+
+
+# --------------------------------------------------------------- bundled
+def policies_dir() -> Path:
+    """Where bundled policies live: ``$PROBEFLOW_POLICIES_DIR``, else the repository's ``policies/``."""
+    override = os.environ.get(ENV_DIR)
+    return Path(override) if override else Path(__file__).resolve().parents[2] / "policies"
+
+
+def bundled_policies() -> Registry[Path]:
+    """Every sub-folder of :func:`policies_dir` holding a config.json, by folder name (scanned on each call)."""
+    registry: Registry[Path] = Registry("bundled policy")
+    root = policies_dir()
+    if root.is_dir():
+        for folder in sorted(p for p in root.iterdir() if p.is_dir() and (p / CONFIG).is_file()):
+            registry.register(folder.name)(folder)
+    return registry
+
+
+def resolve_checkpoint(path_or_name: str | Path) -> Path:
+    """The checkpoint directory for a path or a bundled name; FileNotFoundError naming what is missing."""
+    path = Path(path_or_name)
+    if path.is_dir():
+        missing = [f for f in (CONFIG, WEIGHTS) if not (path / f).is_file()]
+        if missing:
+            raise FileNotFoundError(f"{path} is not a policy checkpoint: missing {', '.join(missing)}{_bundled_hint()}")
+        return path
+    bundled = bundled_policies()
+    name = str(path_or_name)
+    if name in bundled:
+        return resolve_checkpoint(bundled.get(name))
+    if path.exists():
+        raise FileNotFoundError(f"{path} is a file, not a policy checkpoint directory{_bundled_hint()}")
+    raise FileNotFoundError(f"no checkpoint directory {name!r} and no bundled policy of that name{_bundled_hint(name)}")
+
+
+def _bundled_hint(name: str | None = None) -> str:
+    bundled = bundled_policies()
+    if not len(bundled):
+        return f"; no bundled policies in {policies_dir()}"
+    hint = f"; bundled policies: {', '.join(bundled.names())}"
+    if name is not None and "did you mean" in bundled.unknown_message(name):
+        hint += " (did you mean " + bundled.unknown_message(name).rsplit("(did you mean ", 1)[1]
+    return hint

@@ -1,0 +1,219 @@
+"""A flow model plus a solver, behind the ``reset`` / ``act`` interface the evaluation runner drives."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from probeflow_eval.policies._protocol import FlowModel
+from probeflow_eval.policies._timing import clock
+from probeflow_eval.policies.normalizer import Normalizer
+from probeflow_eval.solvers import Solver, make_solver
+
+SolverLike = Solver | str
+
+
+@dataclasses.dataclass(frozen=True)
+class ChunkStats:
+    """Cost of one predicted chunk. Times are wall-clock ms, synced on CUDA; batch values are means."""
+
+    encoder_ms: float  #: obs to tensors, state normalisation and ``encode``
+    solver_ms: float  #: the ODE solve
+    total_ms: float  #: the whole ``predict_chunk`` call, noise draw and un-normalisation included
+    nfe: float  #: velocity evaluations per sample
+    steps: float  #: integration steps per sample
+    similarity: float  #: ProbeFlow's probe cosine similarity, NaN for solvers without a probe
+    calls: int  #: sequential velocity calls (the latency-critical path)
+
+
+class FlowPolicy:
+    """Turns a :class:`FlowModel` into a closed-loop policy with action chunking.
+
+    Every ``n_action_steps`` calls, :meth:`act` predicts a chunk of ``horizon`` actions by solving the flow
+    ODE from noise drawn from a private generator, and queues the first ``n_action_steps`` of them.
+    ``reset(seed)`` reseeds that generator, so one seed gives the same noise sequence for every solver.
+
+    ``normalizer`` (optional) standardises ``obs["state"]`` before ``encode`` and maps the solved chunk from
+    [-1, 1] back to action units; without one the model speaks raw units. ``tasks`` names the tasks the
+    policy knows, in ``task_index`` order; ``()`` means task-agnostic (any task accepted, no index sent).
+    """
+
+    def __init__(
+        self,
+        model: FlowModel,
+        solver: SolverLike = "euler:n=10",
+        *,
+        normalizer: Normalizer | None = None,
+        n_action_steps: int | None = None,
+        tasks: Sequence[str] = (),
+        device: torch.device | str | None = None,
+    ) -> None:
+        if not isinstance(model, FlowModel):
+            raise TypeError(
+                "model must offer encode(obs), velocity(x, t, cond), horizon and action_dim "
+                f"(the FlowModel protocol), got {type(model).__name__}"
+            )
+        for attr in ("horizon", "action_dim"):
+            value = getattr(model, attr)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"model.{attr} must be an int >= 1, got {value!r}")
+        self.model = model
+        self.horizon, self.action_dim = model.horizon, model.action_dim
+        k = self.horizon if n_action_steps is None else n_action_steps
+        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= self.horizon:
+            raise ValueError(f"n_action_steps must be an int in [1, horizon={self.horizon}], got {n_action_steps!r}")
+        self.n_action_steps = k
+        self.tasks = tuple(tasks)
+        if len(set(self.tasks)) != len(self.tasks) or not all(isinstance(t, str) and t for t in self.tasks):
+            raise ValueError(f"tasks must be distinct non-empty strings, got {list(self.tasks)}")
+        if isinstance(model, nn.Module):
+            if device is not None:
+                model.to(device)
+            model.eval()
+            param = next(model.parameters(), None)
+            self.device = param.device if param is not None else torch.device(device or "cpu")
+        else:
+            self.device = torch.device(device or "cpu")
+        if normalizer is not None and normalizer.action_dim != self.action_dim:
+            raise ValueError(f"normalizer has action_dim {normalizer.action_dim}, the model {self.action_dim}")
+        self.normalizer = normalizer.to(self.device) if normalizer is not None else None
+        self._solvers: dict[str, Solver] = {}
+        self.solver = solver
+        self._generator = torch.Generator()
+        self._queue: collections.deque[np.ndarray] = collections.deque()
+        self.chunk_stats: list[ChunkStats] = []
+        self.task: str | None = None
+        self.reset()
+
+    # ------------------------------------------------------------- settings
+    @property
+    def solver(self) -> Solver:
+        return self._solver
+
+    @solver.setter
+    def solver(self, solver: SolverLike) -> None:
+        self._solver = self._resolve(solver)
+
+    @property
+    def pending_actions(self) -> int:
+        """Actions still queued from the last chunk; :meth:`act` replans when this is 0."""
+        return len(self._queue)
+
+    def _resolve(self, solver: SolverLike) -> Solver:
+        if isinstance(solver, Solver):
+            return solver
+        if isinstance(solver, str):
+            if solver not in self._solvers:
+                self._solvers[solver] = make_solver(solver)
+            return self._solvers[solver]
+        raise ValueError(f"solver must be a Solver or a spec string like 'euler:n=10', got {solver!r}")
+
+    # ------------------------------------------------------------ episodes
+    def reset(self, seed: int | None = None, task: str | None = None) -> None:
+        """Start an episode: empty the queue and the stats, reseed the noise, set the task.
+
+        ``task=None`` picks the only task of a one-task policy, else no task.
+        """
+        if seed is None:
+            self._generator.seed()
+        elif isinstance(seed, int) and not isinstance(seed, bool):
+            self._generator.manual_seed(seed)
+        else:
+            raise ValueError(f"seed must be an int or None, got {seed!r}")
+        if task is None and len(self.tasks) == 1:
+            task = self.tasks[0]
+        if task is not None and self.tasks and task not in self.tasks:
+            raise ValueError(f"unknown task {task!r} for this policy; it knows: {', '.join(self.tasks)}")
+        self.task = task
+        self._queue.clear()
+        self.chunk_stats = []
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """The next action (float32 [A]) for one unbatched observation; replans every ``n_action_steps``."""
+        if not self._queue:
+            chunk = self.predict_chunk(obs)
+            if chunk.ndim != 2:
+                raise ValueError(f"act() takes one unbatched observation (state [S]), got state {np.shape(obs['state'])}")
+            self._queue.extend(chunk[: self.n_action_steps])
+        return self._queue.popleft()
+
+    def predict_chunk(self, obs: Mapping[str, Any], solver: SolverLike | None = None) -> np.ndarray:
+        """Predict one action chunk: ``[H, A]`` for an unbatched obs (state ``[S]``), ``[B, H, A]`` for a batch.
+
+        ``solver`` overrides the policy's solver for this call only. Records a :class:`ChunkStats`.
+        """
+        chunk, stats = self._predict(obs, self._resolve(solver) if solver is not None else self._solver, self._generator)
+        self.chunk_stats.append(stats)
+        return chunk
+
+    def warmup(self, n: int = 2, obs: Mapping[str, Any] | None = None) -> None:
+        """Run ``n`` dummy chunks (allocator, kernels, caches); they touch neither the stats, queue nor seed."""
+        if obs is None:
+            example = getattr(self.model, "example_obs", None)
+            if example is None:
+                raise ValueError("this model has no example_obs(); pass warmup(obs=...) with one observation")
+            obs = example(1)
+        generator = torch.Generator().manual_seed(0)
+        for _ in range(n):
+            self._predict(obs, self._solver, generator)
+
+    # -------------------------------------------------------------- the work
+    def _predict(self, obs: Mapping[str, Any], solver: Solver, generator: torch.Generator) -> tuple[np.ndarray, ChunkStats]:
+        device = self.device
+        with torch.inference_mode():
+            start = clock(device)
+            batch, unbatched = self._to_batch(obs)
+            cond = self.model.encode(batch)
+            encoded = clock(device)
+            b = batch["state"].shape[0]
+            x0 = torch.randn((b, self.horizon, self.action_dim), generator=generator).to(device)
+            solve_start = clock(device)
+            out = solver.solve(self.model.velocity, x0, cond)
+            solved = clock(device)
+            x1 = self.normalizer.unnormalize_action(out.x1) if self.normalizer is not None else out.x1
+            chunk = x1.float().cpu().numpy()
+            end = clock(device)
+        sims = out.similarity
+        stats = ChunkStats(
+            encoder_ms=encoded - start,
+            solver_ms=solved - solve_start,
+            total_ms=end - start,
+            nfe=float(out.nfe.double().mean()),
+            steps=float(out.steps.double().mean()),
+            similarity=float(sims.double().mean()) if bool(torch.isfinite(sims).all()) else math.nan,
+            calls=int(out.calls),
+        )
+        return (chunk[0] if unbatched else chunk), stats
+
+    def _to_batch(self, obs: Mapping[str, Any]) -> tuple[dict[str, torch.Tensor], bool]:
+        if not isinstance(obs, Mapping) or "state" not in obs:
+            raise ValueError(f"obs must be a mapping with a 'state' entry, got {type(obs).__name__}")
+        state = torch.as_tensor(obs["state"], dtype=torch.float32, device=self.device)
+        if state.ndim not in (1, 2):
+            raise ValueError(f"obs['state'] must be [S] or [B, S], got shape {tuple(state.shape)}")
+        unbatched = state.ndim == 1
+        if unbatched:
+            state = state[None]
+        if self.normalizer is not None:
+            if state.shape[1] != self.normalizer.state_dim:
+                raise ValueError(f"obs['state'] has {state.shape[1]} dims, the policy expects {self.normalizer.state_dim}")
+            state = self.normalizer.normalize_state(state)
+        batch = {"state": state}
+        if obs.get("pixels") is not None:
+            pixels = torch.as_tensor(obs["pixels"], device=self.device)
+            batch["pixels"] = pixels[None] if unbatched else pixels
+        if obs.get("task_index") is not None:
+            index = torch.as_tensor(obs["task_index"], dtype=torch.int64, device=self.device)
+            batch["task_index"] = index.expand(state.shape[0]) if index.ndim == 0 else index.reshape(state.shape[0])
+        elif self.task is not None and self.tasks:
+            batch["task_index"] = torch.full((state.shape[0],), self.tasks.index(self.task), dtype=torch.int64, device=self.device)
+        elif getattr(self.model, "requires_task_index", False):
+            raise ValueError(f"this policy conditions on the task; call reset(task=...) with one of: {', '.join(self.tasks)}")
+        return batch, unbatched

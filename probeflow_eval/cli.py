@@ -99,6 +99,77 @@ def train_command(
     )
 
 
+def _fail(err: Exception) -> typer.Exit:
+    """Bad input: one clear line on stderr, exit code 2, no traceback."""
+    typer.echo(f"error: {' '.join(str(err).split())}", err=True)
+    return typer.Exit(2)
+
+
+def _split(value: str, what: str) -> tuple[str, ...]:
+    items = tuple(v.strip() for v in value.split(","))
+    if not value.strip() or not all(items):
+        raise ValueError(f"{what} must be a comma-separated list, got {value!r}")
+    return items
+
+
+@app.command("collect")
+def collect_command(
+    suite: str = typer.Option("metaworld_mt50", "--suite", help="env suite"),
+    tasks: str = typer.Option(..., "--tasks", help="comma-separated tasks or groups, or 'all'"),
+    episodes: int = typer.Option(50, "--episodes", help="demonstrations per task"),
+    style: str = typer.Option("via_point", "--style", help="expert style: scripted (one mode) or via_point (multimodal)"),
+    seed: int = typer.Option(0, "--seed", help="collection seed (demo scenes never overlap evaluation scenes)"),
+    max_steps: int = typer.Option(500, "--max-steps", help="step limit per demonstration"),
+    out: Path = typer.Option(..., "--out", help="dataset directory to write"),
+) -> None:
+    """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json)."""
+    import shlex
+
+    try:
+        from probeflow_eval.collect import CollectConfig, collect
+        from probeflow_eval.envs import resolve_tasks
+
+        config = CollectConfig(suite, tuple(resolve_tasks(suite, tasks)), episodes, style, seed, max_steps)
+        command = " ".join(shlex.quote(str(a)) for a in (
+            "probeflow-eval", "collect", "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--style", style,
+            "--seed", seed, "--max-steps", max_steps, "--out", out))
+        rates = collect(config, out, command=command)
+    except (ValueError, FileNotFoundError) as err:
+        raise _fail(err) from None
+    Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
+
+
+@app.command("run")
+def run_command(
+    suite: str = typer.Option("metaworld_mt50", "--suite", help="env suite"),
+    tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks or groups, or 'all' (default: the policy's tasks)"),
+    policy: str = typer.Option("mt5_multimodal", "--policy", help="a bundled policy name or a checkpoint directory"),
+    solver: list[str] = typer.Option(None, "--solver", help="solver spec, repeatable (default: the paper's set)"),
+    episodes: int = typer.Option(10, "--episodes", help="episodes per task per seed"),
+    seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="comma-separated evaluation seeds"),
+    max_steps: int = typer.Option(500, "--max-steps", help="env step limit per episode"),
+    n_action_steps: int | None = typer.Option(None, "--n-action-steps", help="actions executed per chunk (default: the policy's)"),
+    device: str = typer.Option("cpu", "--device", help="torch device"),
+    out: Path = typer.Option(Path("runs/default"), "--out", help="run directory (rerunning resumes it)"),
+) -> None:
+    """Evaluate a policy under several solvers on the same seeded episodes; prints the paper-style table."""
+    try:
+        from probeflow_eval.aggregate import markdown_table, per_task_table
+        from probeflow_eval.envs import resolve_tasks
+        from probeflow_eval.evaluate import DEFAULT_SOLVERS, RunConfig, evaluate
+        from probeflow_eval.policies import load_checkpoint
+
+        _, _, policy_config = load_checkpoint(policy)
+        task_list = resolve_tasks(suite, tasks) if tasks else list(policy_config.tasks)
+        seed_list = tuple(int(s) for s in _split(seeds, "--seeds"))
+        config = RunConfig(suite, tuple(task_list), policy, tuple(solver or DEFAULT_SOLVERS), episodes, seed_list,
+                           max_steps, n_action_steps, device)
+        summaries = evaluate(config, out)
+    except (ValueError, FileNotFoundError, PermissionError) as err:
+        raise _fail(err) from None
+    typer.echo(markdown_table(summaries) + "\n\n" + per_task_table(summaries) + f"\n\nresults: {out}")
+
+
 def _show(value: object) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
 

@@ -21,6 +21,10 @@ from typing import Any
 from probeflow_eval.aggregate import SolverSummary, summarize
 
 
+#: The paper's comparison set (Table I): fixed Euler 50/20/10/3, AB2-10, RK45 and ProbeFlow's defaults.
+DEFAULT_SOLVERS = ("euler:n=50", "euler:n=20", "euler:n=10", "euler:n=3", "ab2:n=10", "rk45", "probeflow")
+
+
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     suite: str

@@ -1,0 +1,93 @@
+"""`collect`, `train` and `run` end to end on a tiny MetaWorld setup, plus the runner's bad-input contract."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from probeflow_eval.cli import app
+
+pytestmark = pytest.mark.sim
+KEYS = {"suite", "task", "seed", "episode", "solver", "success", "env_steps", "nfe", "steps", "encoder_ms",
+        "solver_ms", "total_ms", "error"}
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    pytest.importorskip("metaworld")
+    root = tmp_path_factory.mktemp("pipeline")
+    cli = CliRunner()
+    res = cli.invoke(app, ["collect", "--tasks", "reach-v3", "--episodes", "2", "--out", str(root / "demos")])
+    assert res.exit_code == 0, res.output
+    meta = json.loads((root / "demos" / "meta.json").read_text())
+    assert meta["command"].startswith("probeflow-eval collect") and meta["expert_success"] == {"reach-v3": 1.0}
+    res = cli.invoke(app, ["train", "--data", str(root / "demos"), "--out", str(root / "ckpt"), "--steps", "20",
+                           "--batch-size", "32", "--width", "32", "--blocks", "1", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    return root / "ckpt"
+
+
+def run_args(checkpoint, out, *extra):
+    return ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--solver", "probeflow", "--episodes", "2",
+            "--seeds", "0", "--max-steps", "20", "--out", str(out), *extra]
+
+
+def test_run_writes_records_and_resumes(checkpoint, tmp_path):
+    cli = CliRunner()
+    res = cli.invoke(app, run_args(checkpoint, tmp_path / "run"))
+    assert res.exit_code == 0, res.output
+    assert "| `euler:n=2` |" in res.output and "| `probeflow` |" in res.output
+    lines = (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    assert len(records) == 4 and all(KEYS <= set(r) for r in records)
+    assert {(r["solver"], r["episode"]) for r in records} == {(s, e) for s in ("euler:n=2", "probeflow") for e in (0, 1)}
+    assert all(r["nfe"] == 2 for r in records if r["solver"] == "euler:n=2")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert [s["solver"] for s in summary["solvers"]] == ["euler:n=2", "probeflow"]
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert manifest["config"]["seeds"] == [0] and manifest["versions"]["torch"]
+    # the same command resumes: nothing is run twice
+    res = cli.invoke(app, run_args(checkpoint, tmp_path / "run"))
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "run" / "episodes.jsonl").read_text().splitlines() == lines
+    # a different config on the same directory is refused, and nothing already written is lost
+    res = cli.invoke(app, run_args(checkpoint, tmp_path / "run", "--n-action-steps", "4"))
+    assert res.exit_code == 2 and "different config" in res.stderr
+    assert (tmp_path / "run" / "episodes.jsonl").read_text().splitlines() == lines
+
+
+def test_same_seed_same_scene_and_noise_for_every_solver(checkpoint, tmp_path):
+    res = CliRunner().invoke(app, run_args(checkpoint, tmp_path / "run"))
+    assert res.exit_code == 0, res.output
+    records = [json.loads(x) for x in (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()]
+    again = tmp_path / "again"
+    CliRunner().invoke(app, run_args(checkpoint, again))
+    records2 = [json.loads(x) for x in (again / "episodes.jsonl").read_text().splitlines()]
+    strip = lambda rs: [(r["solver"], r["episode"], r["success"], r["env_steps"], r["chunk_nfe"]) for r in rs]
+    assert strip(records) == strip(records2)
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--solver", "eulr:n=3"], "unknown solver 'eulr'"),
+        (["--solver", "probeflow:epsilon=0"], "epsilon must be > 0"),
+        (["--seeds", ""], "--seeds must be a comma-separated list"),
+        (["--tasks", "reach-v9"], "'reach-v9'; expected one of"),
+        (["--suite", "metaworld"], "unknown env suite 'metaworld'"),
+        (["--episodes", "0"], "episodes must be >= 1"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_nothing_written(checkpoint, tmp_path, extra, message):
+    args = ["run", "--policy", str(checkpoint), "--episodes", "1", "--seeds", "0", "--out", str(tmp_path / "run"), *extra]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert message in res.stderr and "Traceback" not in res.output
+    assert not (tmp_path / "run").exists()
+
+
+def test_missing_policy_is_reported(tmp_path):
+    res = CliRunner().invoke(app, ["run", "--policy", str(tmp_path / "nope"), "--out", str(tmp_path / "run")])
+    assert res.exit_code == 2 and "error:" in res.stderr and not (tmp_path / "run").exists()

@@ -70,7 +70,9 @@ class Solver(abc.ABC):
         _tree.check_batch(cond, x0.shape[0])
         out = self._solve(velocity, x0, cond)
         x1 = out.x1 if out.x1.dtype == x0.dtype else out.x1.to(x0.dtype)
-        if self.check_finite and not bool(torch.isfinite(x1).all()):
+        # The sum is non-finite iff an element is (or it overflows, which the exact check then rules out);
+        # one reduction instead of isfinite + all, since this runs on every solve.
+        if self.check_finite and not math.isfinite(float(x1.sum())) and not bool(torch.isfinite(x1).all()):
             self._raise_non_finite(velocity, x0, cond)
         return dataclasses.replace(out, x1=x1) if x1 is not out.x1 else out
 

@@ -55,7 +55,8 @@ def test_via_point_modes_detour_to_opposite_sides_and_succeed(tmp_path):
     for start, end in zip(demos.episode_starts, demos.episode_ends):
         s0, s = demos.state[start], demos.state[start + 15]
         d = (s0[4:6] - s0[0:2]) / np.linalg.norm(s0[4:6] - s0[0:2])
-        sides.append(np.sign(np.cross(d, s[0:2] - s0[0:2])))
+        moved = s[0:2] - s0[0:2]
+        sides.append(np.sign(d[0] * moved[1] - d[1] * moved[0]))  # z of the 2-D cross product
     assert sides == [1, -1, 1, -1]
     # collection is deterministic
     again = tmp_path / "again"

@@ -139,11 +139,48 @@ def collect_command(
     Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
 
 
+report_app = typer.Typer(help="Reports rebuilt from stored run directories.", no_args_is_help=True)
+app.add_typer(report_app, name="report")
+
+
+@report_app.command("markdown")
+def report_markdown_command(
+    runs: list[Path] = typer.Argument(..., help="run directories written by `probeflow-eval run`"),
+    out: Path = typer.Option(Path("report.md"), "--out", help="markdown file; PNG plots are written beside it"),
+    title: str = typer.Option("probeflow-eval report", "--title"),
+) -> None:
+    """Paper-style tables (and plots, with the `plots` extra) from stored results only."""
+    try:
+        from probeflow_eval.report import write_markdown
+
+        path = write_markdown(list(runs), out, title=title)
+    except (ValueError, FileNotFoundError) as err:
+        raise _fail(err) from None
+    typer.echo(f"wrote {path}")
+
+
+@app.command("export")
+def export_command(
+    policy: str = typer.Option(..., "--policy", help="checkpoint directory or bundled name"),
+    out: Path = typer.Option(..., "--out", help="directory to write (e.g. policies/<name> to bundle it)"),
+    dtype: str = typer.Option("float16", "--dtype", help="storage dtype of the weights: float32, float16, bfloat16"),
+) -> None:
+    """Copy a checkpoint with its weights stored in a smaller dtype (bundled policies use float16)."""
+    try:
+        from probeflow_eval.policies import export_policy
+
+        path = export_policy(policy, out, weights_dtype=dtype)
+    except (ValueError, FileNotFoundError) as err:
+        raise _fail(err) from None
+    size = sum(f.stat().st_size for f in path.iterdir()) / 1e6
+    Console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
+
+
 @app.command("run")
 def run_command(
     suite: str = typer.Option("metaworld_mt50", "--suite", help="env suite"),
     tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks or groups, or 'all' (default: the policy's tasks)"),
-    policy: str = typer.Option("mt5_multimodal", "--policy", help="a bundled policy name or a checkpoint directory"),
+    policy: str = typer.Option("metaworld_wall_multimodal", "--policy", help="a bundled policy name or a checkpoint directory"),
     solver: list[str] = typer.Option(None, "--solver", help="solver spec, repeatable (default: the paper's set)"),
     episodes: int = typer.Option(10, "--episodes", help="episodes per task per seed"),
     seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="comma-separated evaluation seeds"),

@@ -35,8 +35,11 @@ class CollectConfig:
         EXPERT_STYLES.get(self.style)  # unknown style -> the list of valid ones
 
 
-def env_seed(config: CollectConfig, episode: int) -> int:
-    return DEMO_SEED_BASE + config.seed * 10_000 + episode
+def env_seed(config: CollectConfig, episode: int, n_modes: int = 1) -> int:
+    """Scene seed of a demonstration. A multimodal expert shows every scene once in each of its modes
+    (episodes ``k * n_modes ... k * n_modes + n_modes - 1`` share scene ``k``), so the mode cannot be read off
+    the scene: with one mode per scene a network can memorise scene -> mode and the data are unimodal again."""
+    return DEMO_SEED_BASE + config.seed * 10_000 + episode // n_modes
 
 
 def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], None] | None = None) -> TaskDemos:
@@ -47,7 +50,7 @@ def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], 
     states, actions, ends, success, modes, seeds = [], [], [], [], [], []
     try:
         for episode in range(config.episodes):
-            seed = env_seed(config, episode)
+            seed = env_seed(config, episode, expert.n_modes)
             obs, info = env.reset(seed=seed)
             expert.reset(obs["state"], episode)
             ok = False

@@ -13,7 +13,6 @@ import json
 import os
 import platform
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -59,6 +58,19 @@ class RunConfig:
         for task in self.tasks:
             suite.check_task(task)
 
+    def command(self, out: Path) -> str:
+        """The fully resolved ``probeflow-eval run`` command that reproduces this run."""
+        import shlex
+
+        args = ["probeflow-eval", "run", "--suite", self.suite, "--tasks", ",".join(self.tasks), "--policy", self.policy]
+        for spec in self.solvers:
+            args += ["--solver", spec]
+        args += ["--episodes", str(self.episodes), "--seeds", ",".join(map(str, self.seeds)), "--max-steps", str(self.max_steps)]
+        if self.n_action_steps is not None:
+            args += ["--n-action-steps", str(self.n_action_steps)]
+        args += ["--device", self.device, "--out", str(out)]
+        return " ".join(shlex.quote(a) for a in args)
+
     def to_json(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
@@ -102,7 +114,7 @@ def prepare_run_dir(out: Path, config: RunConfig) -> set[tuple]:
             "hardware": {"machine": platform.machine(), "processor": platform.processor(), "cpus": os.cpu_count(),
                          "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
             "torch_threads": torch.get_num_threads(),
-            "command": " ".join(sys.argv),
+            "command": config.command(out),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
         tmp = manifest_path.with_suffix(".json.tmp")

@@ -71,3 +71,47 @@ def test_collect_config_checks_input():
         CollectConfig("metaworld_mt50", ("reach-v3",), episodes=0)
     with pytest.raises(ValueError, match=r"unknown expert style 'viapoint'.*did you mean 'via_point'"):
         CollectConfig("metaworld_mt50", ("reach-v3",), style="viapoint")
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("task", ["reach-wall-v3", "pick-place-wall-v3"])
+def test_wall_detour_modes_succeed_and_their_average_hits_the_wall(task):
+    """The benchmark's multimodality: both routes work, the mean of the two experts' actions never does."""
+    pytest.importorskip("metaworld")
+    from probeflow_eval.envs import make_env
+    from probeflow_eval.experts import make_expert
+
+    env = make_env("metaworld_mt50", task, max_episode_steps=300)
+
+    def rollout(experts):
+        obs, _ = env.reset(seed=7)
+        for i, expert in enumerate(experts):
+            expert.reset(obs["state"], episode=i)
+        while True:
+            action = np.mean([e.get_action(obs["state"]) for e in experts], axis=0)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                return bool(info["is_success"]), obs["state"]
+
+    left, right = (make_expert("wall_detour", "metaworld_mt50", task) for _ in range(2))
+    assert rollout([left])[0] and rollout([right])[0]
+    success, state = rollout([make_expert("wall_detour", "metaworld_mt50", task) for _ in range(2)])
+    assert not success
+    assert state[1] < 0.75  # stuck in front of the wall (y = 0.75)
+    env.close()
+
+
+def test_wall_detour_rejects_tasks_without_the_wall():
+    pytest.importorskip("metaworld")
+    from probeflow_eval.experts import make_expert
+
+    with pytest.raises(ValueError, match="supports the tasks reach-wall-v3, pick-place-wall-v3, got 'reach-v3'"):
+        make_expert("wall_detour", "metaworld_mt50", "reach-v3")
+
+
+def test_multimodal_experts_show_every_scene_in_every_mode():
+    from probeflow_eval.collect import CollectConfig, env_seed
+
+    config = CollectConfig("metaworld_mt50", ("reach-wall-v3",), episodes=6, style="wall_detour")
+    assert [env_seed(config, e, n_modes=2) for e in range(6)] == [100_000, 100_000, 100_001, 100_001, 100_002, 100_002]
+    assert len({env_seed(config, e) for e in range(6)}) == 6  # one mode: every episode a new scene

@@ -91,3 +91,38 @@ def test_bad_input_is_one_line_exit_2_nothing_written(checkpoint, tmp_path, extr
 def test_missing_policy_is_reported(tmp_path):
     res = CliRunner().invoke(app, ["run", "--policy", str(tmp_path / "nope"), "--out", str(tmp_path / "run")])
     assert res.exit_code == 2 and "error:" in res.stderr and not (tmp_path / "run").exists()
+
+
+def test_report_is_rebuilt_from_stored_results(checkpoint, tmp_path):
+    cli = CliRunner()
+    assert cli.invoke(app, run_args(checkpoint, tmp_path / "run")).exit_code == 0
+    res = cli.invoke(app, ["report", "markdown", str(tmp_path / "run"), "--out", str(tmp_path / "rep" / "r.md")])
+    assert res.exit_code == 0, res.output
+    text = (tmp_path / "rep" / "r.md").read_text()
+    assert "| `euler:n=2` | 2.0 | 2.0 |" in text and "| `probeflow` |" in text
+    assert "probe similarity S" in text and "probeflow-eval run" in text
+    pytest.importorskip("matplotlib")
+    assert (tmp_path / "rep" / "r_pareto.png").stat().st_size > 1000
+    # the same run twice is refused: an episode would count double
+    res = cli.invoke(app, ["report", "markdown", str(tmp_path / "run"), str(tmp_path / "run"), "--out", str(tmp_path / "x.md")])
+    assert res.exit_code == 2 and "appears in both" in res.stderr
+    res = cli.invoke(app, ["report", "markdown", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.md")])
+    assert res.exit_code == 2 and "not a run directory" in res.stderr
+
+
+def test_export_float16_halves_the_checkpoint_and_keeps_actions(checkpoint, tmp_path):
+    import numpy as np
+
+    from probeflow_eval.policies import load_policy
+
+    res = CliRunner().invoke(app, ["export", "--policy", str(checkpoint), "--out", str(tmp_path / "small")])
+    assert res.exit_code == 0, res.output
+    size = lambda p: (p / "model.safetensors").stat().st_size
+    assert size(tmp_path / "small") < 0.6 * size(checkpoint)
+    obs = {"state": np.linspace(-1, 1, 39, dtype=np.float32)}
+    a, b = load_policy(checkpoint), load_policy(tmp_path / "small")
+    a.reset(seed=3, task="reach-v3")
+    b.reset(seed=3, task="reach-v3")
+    assert np.abs(a.predict_chunk(obs) - b.predict_chunk(obs)).max() < 1e-2
+    res = CliRunner().invoke(app, ["export", "--policy", str(checkpoint), "--out", str(tmp_path / "x"), "--dtype", "int8"])
+    assert res.exit_code == 2 and "weights_dtype must be one of float32, float16, bfloat16" in res.stderr

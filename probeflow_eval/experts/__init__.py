@@ -1,16 +1,21 @@
 """Scripted experts, plain and deliberately multimodal, for collecting demonstrations.
 
 On clean, unimodal scripted demonstrations a flow policy learns a nearly straight flow and every solver ties,
-so a benchmark built on them cannot tell solvers apart. The ``via_point`` style makes the demonstrations
-multimodal by design: each episode first detours through a via-point on the LEFT or the RIGHT of the straight
-line from the hand to its first target (the object, or the goal for reach-style tasks), then finishes with the
-suite's scripted expert. Both modes succeed; their average, the straight line, is never demonstrated. A
-policy that averages the modes (what one Euler step from noise does: x1 = E[x1 | obs]) heads for the middle,
-where both detours still look equally likely, and is left in states no demonstration visits; a policy that
-integrates the flow properly commits to one side, and its own motion then tells later chunks which side it
-chose. Episodes alternate the modes, so the data are exactly balanced.
+so a benchmark built on them cannot tell solvers apart. A one-step Euler decode returns roughly the mean of
+the demonstrated action chunks for a state (x1 = x0 + v(x0, 0) ~ E[x1 | obs]); it only fails where that mean
+is a bad action. The multimodal styles are built so that it is:
 
->>> expert = make_expert("via_point", "metaworld_mt50", "push-v3")
+- ``wall_detour`` (the benchmark's): go around MetaWorld's wall past its left or its right end, below its top.
+  Both routes succeed; their average runs into the wall (measured: the per-step mean of the two experts'
+  actions fails every episode).
+- ``via_point``: detour through a via-point left or right of the direct path, then the scripted expert. In
+  free space the average path still works, so this one separates solvers only weakly (measured; kept as a
+  milder multimodal setting).
+
+A multimodal expert alternates its modes by episode, and collection shows every scene once in each mode, so
+the data are balanced and the mode cannot be read off the scene.
+
+>>> expert = make_expert("wall_detour", "metaworld_mt50", "reach-wall-v3")
 >>> expert.reset(obs["state"], episode=3)          # mode = 3 % 2
 >>> action = expert.get_action(obs["state"])
 """
@@ -109,6 +114,70 @@ class ViaPointExpert:
                 action[:3] = np.clip(self.gain * error, -1.0, 1.0)
                 return action
         return np.asarray(self.base.get_action(state), dtype=np.float32)
+
+
+#: MetaWorld's wall in the *-wall-v3 tasks: x from -0.02 to 0.22 at y = 0.75, 0.12 m high (from its MJCF).
+_WALL_X = (-0.02, 0.22)
+_WALL_TASKS = ("reach-wall-v3", "pick-place-wall-v3")
+
+
+@EXPERT_STYLES.register("wall_detour")
+class WallDetourExpert:
+    """Go AROUND MetaWorld's wall, past its left (mode 0) or right (mode 1) end, low enough to hit it otherwise.
+
+    The scripted wall experts lift over the wall: one mode. Here the route runs at ``height`` (below the wall's
+    0.12 m top) through ``(x_side, 0.68)`` and ``(x_side, 0.83)``, ``margin`` beyond the wall's end, then to the
+    goal; pick-place grasps the puck first and carries it along the route. Both modes succeed; the average of
+    the two routes runs into the middle of the wall, so a policy that averages the modes is physically blocked
+    (replaying the per-step mean of the two experts' actions fails every episode; see the tests). Tasks:
+    ``reach-wall-v3``, ``pick-place-wall-v3``.
+    """
+
+    n_modes = 2
+
+    def __init__(self, base: BaseExpert, task: str, margin: float = 0.1, height: float = 0.07,
+                 reach_tol: float = 0.02, gain: float = 10.0) -> None:
+        if task not in _WALL_TASKS:
+            raise ValueError(f"expert style 'wall_detour' supports the tasks {', '.join(_WALL_TASKS)}, got {task!r}")
+        self.task, self.margin, self.height, self.reach_tol, self.gain = task, margin, height, reach_tol, gain
+        self.mode, self.route, self.leg, self.phase, self.closing = 0, [], 0, "route", 0
+
+    def reset(self, state: np.ndarray, episode: int) -> None:
+        self.mode = episode % self.n_modes
+        x = _WALL_X[0] - self.margin if self.mode == 0 else _WALL_X[1] + self.margin
+        self.route = [np.array([x, 0.68, self.height]), np.array([x, 0.83, self.height])]
+        self.leg, self.closing = 0, 0
+        self.phase = "grasp" if self.task.startswith("pick-place") else "route"
+
+    def get_action(self, state: np.ndarray) -> np.ndarray:
+        hand, puck, goal = state[:3], state[4:7], state[-3:]
+        effort = 1.0 if self.task.startswith("pick-place") and self.phase == "route" else 0.0
+        if self.phase == "grasp":
+            target, effort = self._grasp(hand, puck)
+        elif self.leg < len(self.route):
+            target = self.route[self.leg]
+            if np.linalg.norm(target - hand) < self.reach_tol:
+                self.leg += 1
+        else:
+            target = goal
+        action = np.zeros(4, dtype=np.float32)
+        action[:3] = np.clip(self.gain * (target - hand), -1.0, 1.0)
+        action[3] = effort
+        return action
+
+    def _grasp(self, hand: np.ndarray, puck: np.ndarray) -> tuple[np.ndarray, float]:
+        """Above the puck, down, close for a few steps, lift to the route height; then follow the route."""
+        grip_point = puck + np.array([-0.005, 0.0, 0.0])
+        if self.closing == 0 and np.linalg.norm(hand[:2] - puck[:2]) > 0.015:
+            return grip_point + np.array([0.0, 0.0, 0.1]), 0.0
+        if self.closing == 0 and hand[2] - puck[2] > 0.03:
+            return grip_point, 0.0
+        self.closing += 1
+        if self.closing <= 12:
+            return hand.copy(), 1.0
+        if puck[2] > 0.04:
+            self.phase = "route"
+        return np.array([hand[0], hand[1], self.height + 0.01]), 1.0
 
 
 def list_styles() -> list[str]:

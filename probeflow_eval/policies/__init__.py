@@ -38,6 +38,7 @@ from probeflow_eval.policies._timing import clock, set_single_thread
 from probeflow_eval.policies.checkpoint import (
     PolicyConfig,
     bundled_policies,
+    export_policy,
     load_checkpoint,
     load_policy,
     policies_dir,
@@ -82,6 +83,7 @@ __all__ = [
     "TrainConfig",
     "build_model",
     "bundled_policies",
+    "export_policy",
     "clock",
     "count_params",
     "load_checkpoint",

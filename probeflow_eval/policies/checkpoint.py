@@ -72,8 +72,18 @@ class PolicyConfig:
         )
 
 
-def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: PolicyConfig, path: str | Path) -> Path:
-    """Write ``model.safetensors`` and ``config.json`` into the directory ``path`` (created if needed)."""
+#: Storage dtypes for model weights; loading casts them back into the float32 parameters.
+WEIGHT_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: PolicyConfig, path: str | Path,
+                weights_dtype: str = "float32") -> Path:
+    """Write ``model.safetensors`` and ``config.json`` into the directory ``path`` (created if needed).
+
+    ``weights_dtype="float16"`` halves the file (for bundled checkpoints); the normaliser stays float32.
+    """
+    if weights_dtype not in WEIGHT_DTYPES:
+        raise ValueError(f"weights_dtype must be one of {', '.join(WEIGHT_DTYPES)}, got {weights_dtype!r}")
     from safetensors.torch import save_file
 
     if not isinstance(model, ReferenceFlowModel):
@@ -87,7 +97,11 @@ def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: Polic
         )
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    tensors = {_MODEL_PREFIX + k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    dtype = WEIGHT_DTYPES[weights_dtype]
+    tensors = {
+        _MODEL_PREFIX + k: (v.to(dtype) if v.is_floating_point() else v).detach().cpu().contiguous()
+        for k, v in model.state_dict().items()
+    }
     tensors.update(normalizer.tensors())
     tmp = path / (WEIGHTS + ".tmp")
     save_file(tensors, str(tmp), metadata={"format": FORMAT})
@@ -124,6 +138,17 @@ def load_checkpoint(path_or_name: str | Path, device: str | torch.device = "cpu"
     except RuntimeError as err:
         raise ValueError(f"{path / WEIGHTS} does not fit its config.json: {err}") from None
     return model.to(device).eval(), normalizer, config
+
+
+def export_policy(path_or_name: str | Path, out: str | Path, weights_dtype: str = "float16") -> Path:
+    """Copy a checkpoint to ``out`` with its weights stored as ``weights_dtype`` (e.g. to bundle it)."""
+    model, normalizer, config = load_checkpoint(path_or_name)
+    out = Path(out)
+    saved = save_policy(model, normalizer, config, out, weights_dtype=weights_dtype)
+    card = resolve_checkpoint(path_or_name) / "MODEL_CARD.md"
+    if card.is_file() and not (out / "MODEL_CARD.md").exists():
+        (out / "MODEL_CARD.md").write_text(card.read_text())
+    return saved
 
 
 def load_policy(

@@ -76,9 +76,11 @@ class RunConfig:
 
 
 def _git_revision() -> str | None:
+    """HEAD of the checkout the package runs from, with ``+dirty`` when its tracked files have changes."""
+    root = str(Path(__file__).resolve().parents[1])
     try:
-        root = Path(__file__).resolve().parents[1]
-        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        git = lambda *a: subprocess.run(["git", "-C", root, *a], capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+        return git("rev-parse", "HEAD") + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
     except (OSError, subprocess.SubprocessError):
         return None
 
@@ -150,8 +152,8 @@ def evaluate(config: RunConfig, out: str | Path, progress: bool = True) -> list[
     from probeflow_eval.solvers import make_solver
 
     out = Path(out)
+    set_single_thread()  # before the manifest, which records the thread count
     done = prepare_run_dir(out, config)
-    set_single_thread()
     policy = load_policy(config.policy, solver=config.solvers[0], device=config.device)
     if config.n_action_steps is not None:
         policy.n_action_steps = config.n_action_steps

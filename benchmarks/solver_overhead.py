@@ -1,7 +1,9 @@
 """Solver bookkeeping overhead, measured side by side in one run (CPU, one torch thread).
 
 (a) Each solver at B=1: wall time of a solve / (its NFE x one bare forward at B=1). 1.00 means the solver adds
-    nothing on top of the network; the goal for ProbeFlow is <= 1.05.
+    nothing on top of the network; the goal for ProbeFlow is <= 1.05. On a noisy 2-core machine the direct
+    ratio moves by about 5% between identical runs, so the solver's own bookkeeping is also timed alone, with
+    a velocity that costs nothing, and turned into the same ratio.
 (b) ProbeFlow at B=32 with mixed per-sample N, three ways: ours (finished samples drop out of the batch), the
     whole batch looped until every sample is done (AdaFlow-style masking), and one sample at a time. Each is
     divided by (max N + 1) bare forwards at B=32, the sequential calls ProbeFlow needs; goal: ours <= 1.1.
@@ -13,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
 import time
 
 import torch
@@ -63,15 +64,19 @@ def timed(fn, reps: int) -> float:
     return (time.perf_counter() - start) / reps
 
 
-def median_times(cases: dict, repeats: int, reps: int) -> dict[str, float]:
-    """Interleave the cases round by round so that machine noise hits them alike; median per case."""
+def best_times(cases: dict, repeats: int, reps: int) -> dict[str, float]:
+    """Interleave the cases round by round so that machine noise hits them alike; the best round per case.
+
+    Noise on a shared machine only ever adds time, so the fastest round is the steadiest estimate of what a
+    case costs (as ``timeit`` advises); every case, the bare forward included, is treated the same way.
+    """
     samples: dict[str, list[float]] = {name: [] for name in cases}
     for fn in cases.values():
         fn()  # warm-up
     for _ in range(repeats):
         for name, fn in cases.items():
             samples[name].append(timed(fn, reps))
-    return {name: statistics.median(v) for name, v in samples.items()}
+    return {name: min(v) for name, v in samples.items()}
 
 
 def loop_whole_batch(solver, net, x0, cond):
@@ -105,23 +110,53 @@ def main() -> None:
         part_b(net, args.repeats)
 
 
+class FreeVelocity:
+    """A velocity that costs (almost) nothing: precomputed outputs, one direction at t = 0 and another after.
+
+    Solving with it times the solver's own bookkeeping, in microseconds and with little noise; the two
+    directions make ProbeFlow see S < 1, so its N = n_max branch runs too.
+    """
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        gen = torch.Generator().manual_seed(2)
+        self.start, self.later = torch.randn(shape, generator=gen), torch.randn(shape, generator=gen)
+
+    def __call__(self, x, t, cond):
+        return self.start if t[0].item() == 0.0 else self.later  # the .item() is charged to the solver
+
+
 def part_a(net, repeats: int) -> None:
     x0, cond = torch.randn(1, HORIZON, ACTION_DIM), torch.randn(1, COND_DIM)
     t = torch.zeros(1)
+    free = FreeVelocity(tuple(x0.shape))
     specs = ["euler:n=1", "euler:n=10", "euler:n=50", "heun:n=5", "midpoint:n=5", "rk4:n=3", "ab2:n=10", "rk45",
              "probeflow:epsilon=1000", "probeflow:epsilon=1e-9", "probeflow"]
     solvers = {spec: make_solver(spec) for spec in specs}
     nfe = {spec: int(s.solve(net, x0, cond).nfe[0]) for spec, s in solvers.items()}
-    cases = {"forward": lambda: net(x0, t, cond)}
+    def hand_euler10():  # the floor: the Euler loop a policy writes by hand, no checks, no bookkeeping
+        x = x0
+        for k in range(10):
+            x = torch.add(x, net(x, torch.full((1,), k / 10), cond), alpha=0.1)
+
+    cases = {"forward": lambda: net(x0, t, cond), "hand_euler10": hand_euler10}
     cases.update({spec: (lambda s=s: s.solve(net, x0, cond)) for spec, s in solvers.items()})
-    times = median_times(cases, repeats, reps=20)
+    times = best_times(cases, repeats, reps=20)
+    # the free velocity's NFE can differ from the net's (rk45 adapts, probeflow picks N): charge per evaluation
+    free_nfe = {spec: int(s.solve(free, x0, cond).nfe[0]) for spec, s in solvers.items()}
+    books = best_times({spec: (lambda s=s: s.solve(free, x0, cond)) for spec, s in solvers.items()}, repeats, reps=200)
     fwd = times["forward"]
-    print(f"\n(a) B=1: one bare forward = {fwd * 1e3:.3f} ms")
-    print(f"| solver | NFE | solve ms | NFE x forward ms | ratio |")
-    print(f"|---|---:|---:|---:|---:|")
+    print(f"\n(a) B=1: one bare forward = {fwd * 1e3:.3f} ms. 'direct' divides the measured solve by NFE forwards "
+          "(noise on this machine: about +-5%); 'bookkeeping' is the solve with a free velocity, per evaluation, "
+          "and 'ratio from bookkeeping' = 1 + bookkeeping per evaluation / forward.")
+    print("| solver | NFE | solve ms | NFE x forward ms | direct ratio | bookkeeping us (free NFE) | ratio from bookkeeping |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    print(f"| hand-written Euler loop, n=10 (the floor) | 10 | {times['hand_euler10'] * 1e3:.3f} | {10 * fwd * 1e3:.3f} "
+          f"| {times['hand_euler10'] / (10 * fwd):.3f} | - | - |")
     for spec in specs:
         note = {"probeflow:epsilon=1000": " (N=n_min branch)", "probeflow:epsilon=1e-9": " (N=n_max branch)"}.get(spec, "")
-        print(f"| {spec}{note} | {nfe[spec]} | {times[spec] * 1e3:.3f} | {nfe[spec] * fwd * 1e3:.3f} | {times[spec] / (nfe[spec] * fwd):.3f} |")
+        per_eval = books[spec] / free_nfe[spec]
+        print(f"| {spec}{note} | {nfe[spec]} | {times[spec] * 1e3:.3f} | {nfe[spec] * fwd * 1e3:.3f} "
+              f"| {times[spec] / (nfe[spec] * fwd):.3f} | {books[spec] * 1e6:.1f} ({free_nfe[spec]}) | {1 + per_eval / fwd:.3f} |")
 
 
 def part_b(net, repeats: int) -> None:
@@ -144,7 +179,7 @@ def part_b(net, repeats: int) -> None:
         "whole batch until all done": lambda: loop_whole_batch(solver, net, x0, cond),
         "one sample at a time": alone,
     }
-    times = median_times(cases, max(3, repeats // 3), reps=3)
+    times = best_times(cases, max(3, repeats // 3), reps=3)
     calls = int(n.max()) + 1
     budget = calls * times["forward B=32"]
     torch.testing.assert_close(loop_whole_batch(solver, net, x0, cond), out.x1, rtol=1e-4, atol=1e-5)

@@ -20,6 +20,10 @@ from probeflow_eval.solvers._base import (
 from probeflow_eval.solvers._registry import register_solver
 
 
+def _is_plain_cpu_float(t: torch.Tensor) -> bool:
+    return t.device.type == "cpu" and t.dtype == torch.float32 and not t.requires_grad
+
+
 @register_solver("probeflow")
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ProbeFlowSolver(Solver):
@@ -77,7 +81,7 @@ class ProbeFlowSolver(Solver):
             x1=x1,
             nfe=nfe_steps[0],
             steps=nfe_steps[1],
-            similarity=sim.detach().to(device="cpu", dtype=torch.float32),
+            similarity=sim if _is_plain_cpu_float(sim) else sim.detach().to(device="cpu", dtype=torch.float32),
             calls=calls,
         )
 
@@ -86,14 +90,18 @@ class ProbeFlowSolver(Solver):
         b, n_min, pdt = x0.shape[0], self.n_min, self.probe_dt
         if all(k == n_min for k in n):
             return torch.add(x_probe, v_probe, alpha=1.0 - pdt), 2
-        if all(k == n[0] for k in n):  # one shared grid: no reordering
-            order = None
-        else:  # samples still integrating form a prefix of the reordered batch
-            order = sorted(range(b), key=lambda i: -n[i])
-            n = [n[i] for i in order]
-            perm = torch.tensor(order, device=x0.device)
-            x0, v_start, x_probe, v_probe = (t.index_select(0, perm) for t in (x0, v_start, x_probe, v_probe))
-            cond = _tree.take(cond, perm)
+        if all(k == n[0] for k in n):  # one shared grid (always at B=1): plain Euler, scalar step
+            dt = 1.0 / n[0]
+            x = torch.add(x0, v_start, alpha=dt)
+            for i in range(1, n[0]):
+                x = torch.add(x, self._eval(velocity, x, self._time(i * dt, x), cond), alpha=dt)
+            return x, n[0] + 1
+        # mixed N: reorder by N, descending, so the samples still integrating are always a prefix
+        order = sorted(range(b), key=lambda i: -n[i])
+        n = [n[i] for i in order]
+        perm = torch.tensor(order, device=x0.device)
+        x0, v_start, x_probe, v_probe = (t.index_select(0, perm) for t in (x0, v_start, x_probe, v_probe))
+        cond = _tree.take(cond, perm)
 
         restart = sum(k > n_min for k in n)  # the prefix that does not finish from the probe
         shape = (-1,) + (1,) * (x0.ndim - 1)
@@ -112,6 +120,4 @@ class ProbeFlowSolver(Solver):
             calls += 1
         done.append(x)
         x1 = torch.cat(done[::-1]) if len(done) > 1 else done[0]  # back to descending-N row order
-        if order is not None:
-            x1 = x1.index_select(0, torch.argsort(perm))
-        return x1, calls
+        return x1.index_select(0, torch.argsort(perm)), calls

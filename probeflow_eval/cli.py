@@ -176,32 +176,109 @@ def export_command(
     Console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
 
+_SUITE = typer.Option("metaworld_mt50", "--suite", help="env suite")
+_TASKS = typer.Option(None, "--tasks", help="comma-separated tasks or groups, or 'all' (default: the policy's tasks)")
+_POLICY = typer.Option("metaworld_wall_multimodal", "--policy", help="a bundled policy name or a checkpoint directory")
+_EPISODES = typer.Option(10, "--episodes", help="episodes per task per seed")
+_SEEDS = typer.Option("0,1,2,3,4", "--seeds", help="comma-separated evaluation seeds")
+_MAX_STEPS = typer.Option(500, "--max-steps", help="env step limit per episode")
+_ACTION_STEPS = typer.Option(None, "--n-action-steps", help="actions executed per chunk (default: the policy's)")
+_DEVICE = typer.Option("cpu", "--device", help="torch device")
+_WORKERS = typer.Option(1, "--workers", help="worker processes, one torch thread each (results do not depend on it)")
+
+
 @app.command("run")
 def run_command(
-    suite: str = typer.Option("metaworld_mt50", "--suite", help="env suite"),
-    tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks or groups, or 'all' (default: the policy's tasks)"),
-    policy: str = typer.Option("metaworld_wall_multimodal", "--policy", help="a bundled policy name or a checkpoint directory"),
+    suite: str = _SUITE,
+    tasks: str | None = _TASKS,
+    policy: str = _POLICY,
     solver: list[str] = typer.Option(None, "--solver", help="solver spec, repeatable (default: the paper's set)"),
-    episodes: int = typer.Option(10, "--episodes", help="episodes per task per seed"),
-    seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="comma-separated evaluation seeds"),
-    max_steps: int = typer.Option(500, "--max-steps", help="env step limit per episode"),
-    n_action_steps: int | None = typer.Option(None, "--n-action-steps", help="actions executed per chunk (default: the policy's)"),
-    device: str = typer.Option("cpu", "--device", help="torch device"),
+    episodes: int = _EPISODES,
+    seeds: str = _SEEDS,
+    max_steps: int = _MAX_STEPS,
+    n_action_steps: int | None = _ACTION_STEPS,
+    device: str = _DEVICE,
+    workers: int = _WORKERS,
     out: Path = typer.Option(Path("runs/default"), "--out", help="run directory (rerunning resumes it)"),
 ) -> None:
     """Evaluate a policy under several solvers on the same seeded episodes; prints the paper-style table."""
+    from probeflow_eval.evaluate import DEFAULT_SOLVERS
+
+    _execute(suite, tasks, policy, tuple(solver or DEFAULT_SOLVERS), episodes, seeds, max_steps, n_action_steps,
+             device, workers, out)
+
+
+#: sweep parameter -> the ProbeFlow option it sets
+SWEEPS = {"epsilon": "epsilon", "probe-dt": "probe_dt"}
+
+
+@app.command("sweep")
+def sweep_command(
+    parameter: str = typer.Argument(..., help=f"what to sweep: {', '.join(SWEEPS)}"),
+    values: str = typer.Option(..., "--values", help="comma-separated values, e.g. 0.001,0.002,0.004,0.008"),
+    base: str = typer.Option("probeflow", "--base", help="the ProbeFlow spec the values are set on"),
+    suite: str = _SUITE,
+    tasks: str | None = _TASKS,
+    policy: str = _POLICY,
+    episodes: int = _EPISODES,
+    seeds: str = _SEEDS,
+    max_steps: int = _MAX_STEPS,
+    n_action_steps: int | None = _ACTION_STEPS,
+    device: str = _DEVICE,
+    workers: int = _WORKERS,
+    out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
+) -> None:
+    """Sweep one ProbeFlow option (the paper's Tables III/IV and Fig. 4) into a normal run directory."""
+    try:
+        from probeflow_eval.solvers import make_solver, parse_spec
+
+        if parameter not in SWEEPS:
+            raise ValueError(f"unknown sweep {parameter!r}; expected one of: {', '.join(SWEEPS)}")
+        name, options = parse_spec(base)
+        if name != "probeflow":
+            raise ValueError(f"--base must be a probeflow spec, got {base!r}")
+        key = SWEEPS[parameter]
+        if key in options:
+            raise ValueError(f"--base must not set {key}: the sweep sets it")
+        _floats(values, "--values")
+        specs = tuple(f"{base.strip()}{',' if ':' in base else ':'}{key}={v.strip()}" for v in values.split(","))
+        for spec in specs:
+            make_solver(spec)  # epsilon <= 0, probe_dt outside (0, 1): refused before anything runs
+    except ValueError as err:
+        raise _fail(err) from None
+    _execute(suite, tasks, policy, specs, episodes, seeds, max_steps, n_action_steps, device, workers,
+             out or Path(f"runs/sweep_{parameter}"))
+
+
+def _floats(value: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in _split(value, what)]
+    except ValueError:
+        raise ValueError(f"{what} must be comma-separated numbers, got {value!r}") from None
+
+
+def _execute(suite, tasks, policy, solvers, episodes, seeds, max_steps, n_action_steps, device, workers, out) -> None:
+    """Validate everything, then evaluate; bad input is one stderr line and exit 2, with nothing written."""
     try:
         from probeflow_eval.aggregate import markdown_table, per_task_table
         from probeflow_eval.envs import resolve_tasks
-        from probeflow_eval.evaluate import DEFAULT_SOLVERS, RunConfig, evaluate
+        from probeflow_eval.evaluate import RunConfig, evaluate
         from probeflow_eval.policies import load_checkpoint
 
         _, _, policy_config = load_checkpoint(policy)
         task_list = resolve_tasks(suite, tasks) if tasks else list(policy_config.tasks)
-        seed_list = tuple(int(s) for s in _split(seeds, "--seeds"))
-        config = RunConfig(suite, tuple(task_list), policy, tuple(solver or DEFAULT_SOLVERS), episodes, seed_list,
-                           max_steps, n_action_steps, device)
-        summaries = evaluate(config, out)
+        unknown = [t for t in task_list if policy_config.tasks and t not in policy_config.tasks]
+        if unknown:
+            raise ValueError(f"policy {policy!r} was not trained on {', '.join(unknown)}; it knows: {', '.join(policy_config.tasks)}")
+        try:
+            seed_list = tuple(int(s) for s in _split(seeds, "--seeds"))
+        except ValueError:
+            raise ValueError(f"--seeds must be a comma-separated list of ints, got {seeds!r}") from None
+        if workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {workers}")
+        config = RunConfig(suite, tuple(task_list), policy, tuple(solvers), episodes, seed_list, max_steps,
+                           n_action_steps, device)
+        summaries = evaluate(config, out, workers=workers)
     except (ValueError, FileNotFoundError, PermissionError) as err:
         raise _fail(err) from None
     typer.echo(markdown_table(summaries) + "\n\n" + per_task_table(summaries) + f"\n\nresults: {out}")

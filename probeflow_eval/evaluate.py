@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import subprocess
@@ -143,52 +144,176 @@ def read_episodes(out: Path) -> list[dict[str, Any]]:
     return records
 
 
-def evaluate(config: RunConfig, out: str | Path, progress: bool = True) -> list[SolverSummary]:
+@dataclasses.dataclass(frozen=True)
+class Unit:
+    """A block of work: some episodes of one task under one seed, every solver on each of them."""
+
+    task: str
+    seed: int
+    episodes: tuple[int, ...]
+
+
+class Worker:
+    """Owns one policy copy and one env per task (built once, reused across episodes); runs units."""
+
+    def __init__(self, config: RunConfig) -> None:
+        from probeflow_eval.policies import load_policy, set_single_thread
+        from probeflow_eval.solvers import make_solver
+
+        set_single_thread()
+        self.config = config
+        self.policy = load_policy(config.policy, solver=config.solvers[0], device=config.device)
+        if config.n_action_steps is not None:
+            self.policy.n_action_steps = config.n_action_steps
+        self.policy.warmup()
+        self.solvers = {spec: make_solver(spec) for spec in config.solvers}
+        self.envs: dict[str, Any] = {}
+
+    def run(self, unit: Unit, done: frozenset, emit) -> None:
+        from probeflow_eval.envs import make_env
+        from probeflow_eval.rollout import run_episode
+
+        c = self.config
+        if unit.task not in self.envs:
+            self.envs[unit.task] = make_env(c.suite, unit.task, max_episode_steps=c.max_steps)
+        env = self.envs[unit.task]
+        for episode in unit.episodes:
+            for spec, solver in self.solvers.items():
+                if (unit.task, unit.seed, episode, spec) in done:
+                    continue
+                self.policy.solver = solver
+                rec = run_episode(env, self.policy, suite=c.suite, task=unit.task, seed=unit.seed, episode=episode, solver=spec)
+                emit(rec.to_json())
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
+_WORKER: Worker | None = None
+_QUEUE: Any = None
+
+
+def _init_worker(config: RunConfig, queue: Any) -> None:
+    global _WORKER, _QUEUE
+    _WORKER, _QUEUE = Worker(config), queue
+
+
+def _run_unit(unit: Unit, done: frozenset) -> Unit:
+    assert _WORKER is not None  # set by the pool initializer, never user input
+    _WORKER.run(unit, done, _QUEUE.put)
+    return unit
+
+
+def make_units(config: RunConfig, done: set[tuple]) -> list[Unit]:
+    """One unit per (task, seed), holding the episodes with a solver still to run."""
+    units = []
+    for task in config.tasks:
+        for seed in config.seeds:
+            todo = tuple(e for e in range(config.episodes)
+                         if any((task, seed, e, spec) not in done for spec in config.solvers))
+            if todo:
+                units.append(Unit(task, seed, todo))
+    return units
+
+
+def failed_record(config: RunConfig, unit: Unit, episode: int, solver: str, error: str) -> dict[str, Any]:
+    """The record of an episode whose worker died twice: a failure, with the reason."""
+    from probeflow_eval.rollout import EpisodeRecord
+
+    nan = math.nan
+    return EpisodeRecord(suite=config.suite, task=unit.task, seed=unit.seed, episode=episode, solver=solver,
+                         success=False, env_steps=0, chunks=0, nfe=nan, steps=nan, similarity=nan, encoder_ms=nan,
+                         solver_ms=nan, total_ms=nan, env_ms=nan, wall_s=0.0, error=error).to_json()
+
+
+def evaluate(config: RunConfig, out: str | Path, workers: int = 1, progress: bool = True) -> list[SolverSummary]:
+    """Run every unit not yet done (resuming ``out``); per-episode records are flushed as they arrive.
+
+    With ``workers > 1`` units run in that many processes (spawned, one torch thread each). Episode seeds
+    fix scenes and noise, so records do not depend on the number of workers or the order units finish in.
+    A unit whose worker dies is retried once in a fresh pool; after that its missing episodes are recorded
+    as failed, with the error.
+    """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from probeflow_eval.envs import make_env
-    from probeflow_eval.policies import load_policy, set_single_thread
-    from probeflow_eval.rollout import run_episode
-    from probeflow_eval.solvers import make_solver
+    from probeflow_eval.policies import set_single_thread
 
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     set_single_thread()  # before the manifest, which records the thread count
     done = prepare_run_dir(out, config)
-    policy = load_policy(config.policy, solver=config.solvers[0], device=config.device)
-    if config.n_action_steps is not None:
-        policy.n_action_steps = config.n_action_steps
-    policy.warmup()
-    solvers = {spec: make_solver(spec) for spec in config.solvers}
-    total = len(config.tasks) * len(config.seeds) * config.episodes * len(solvers)
-    wins: dict[str, list[int]] = {s: [0, 0] for s in solvers}
+    total = len(config.tasks) * len(config.seeds) * config.episodes * len(config.solvers)
+    wins: dict[str, list[int]] = {s: [0, 0] for s in config.solvers}
     with open(out / "episodes.jsonl", "a") as sink, Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[sr]}"),
         TimeRemainingColumn(), disable=not progress,
     ) as bar:
         handle = bar.add_task("episodes", total=total, completed=len(done), sr="")
-        for task in config.tasks:
-            env = make_env(config.suite, task, max_episode_steps=config.max_steps)
+
+        def write(rec: dict[str, Any]) -> None:
+            sink.write(json.dumps(rec) + "\n")
+            sink.flush()
+            done.add(_key(rec))
+            wins[rec["solver"]][0] += bool(rec["success"])
+            wins[rec["solver"]][1] += 1
+            sr = "  ".join(f"{s}: {w / n:.2f}" for s, (w, n) in wins.items() if n)
+            bar.update(handle, advance=1, description=f"{rec['task']} seed {rec['seed']}", sr=sr)
+
+        units = make_units(config, done)
+        if workers == 1 or len(units) <= 1:
+            worker = Worker(config)
             try:
-                for seed in config.seeds:
-                    for episode in range(config.episodes):
-                        for spec, solver in solvers.items():
-                            if (task, seed, episode, spec) in done:
-                                continue
-                            policy.solver = solver
-                            rec = run_episode(env, policy, suite=config.suite, task=task, seed=seed, episode=episode, solver=spec)
-                            sink.write(json.dumps(rec.to_json()) + "\n")
-                            sink.flush()
-                            wins[spec][0] += rec.success
-                            wins[spec][1] += 1
-                            sr = "  ".join(f"{s.split(':')[0]}:{w / n:.2f}" for s, (w, n) in list(wins.items())[:6] if n)
-                            bar.update(handle, advance=1, description=f"{task} seed {seed}", sr=sr)
+                for unit in units:
+                    worker.run(unit, frozenset(done), write)
             finally:
-                env.close()
+                worker.close()
+        else:
+            _run_pool(config, units, done, workers, write)
     summaries = summarize(read_episodes(out))
     order = {s: i for i, s in enumerate(config.solvers)}
     summaries.sort(key=lambda s: order.get(s.solver, len(order)))
     write_summary(out, summaries)
     return summaries
+
+
+def _run_pool(config: RunConfig, units: list[Unit], done: set[tuple], workers: int, write) -> None:
+    import multiprocessing as mp
+    import queue as queue_lib
+    from concurrent.futures import ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")
+    for attempt in (1, 2):
+        records = ctx.Queue()
+        failed: list[tuple[Unit, str]] = []
+        with ProcessPoolExecutor(min(workers, len(units)), mp_context=ctx, initializer=_init_worker,
+                                 initargs=(config, records)) as pool:
+            pending = {pool.submit(_run_unit, unit, frozenset(done)): unit for unit in units}
+            while pending:
+                try:
+                    write(records.get(timeout=0.2))
+                    continue
+                except queue_lib.Empty:
+                    pass
+                finished, _ = wait(list(pending), timeout=0)
+                for future in finished:
+                    unit = pending.pop(future)
+                    if future.exception() is not None:
+                        failed.append((unit, f"{type(future.exception()).__name__}: {future.exception()}"))
+        while True:  # records a unit sent before its future resolved
+            try:
+                write(records.get(timeout=0.5))
+            except queue_lib.Empty:
+                break
+        units = [unit for unit, _ in failed]
+        if not units:
+            return
+    for unit, error in failed:
+        for episode in unit.episodes:
+            for spec in config.solvers:
+                if (unit.task, unit.seed, episode, spec) not in done:
+                    write(failed_record(config, unit, episode, spec, f"worker failed twice: {error}"))
 
 
 def write_summary(out: Path, summaries: list[SolverSummary]) -> None:

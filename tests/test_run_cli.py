@@ -75,6 +75,7 @@ def test_same_seed_same_scene_and_noise_for_every_solver(checkpoint, tmp_path):
         (["--solver", "eulr:n=3"], "unknown solver 'eulr'"),
         (["--solver", "probeflow:epsilon=0"], "epsilon must be > 0"),
         (["--seeds", ""], "--seeds must be a comma-separated list"),
+        (["--seeds", "0,x"], "--seeds must be a comma-separated list of ints"),
         (["--tasks", "reach-v9"], "'reach-v9'; expected one of"),
         (["--suite", "metaworld"], "unknown env suite 'metaworld'"),
         (["--episodes", "0"], "episodes must be >= 1"),
@@ -126,3 +127,49 @@ def test_export_float16_halves_the_checkpoint_and_keeps_actions(checkpoint, tmp_
     assert np.abs(a.predict_chunk(obs) - b.predict_chunk(obs)).max() < 1e-2
     res = CliRunner().invoke(app, ["export", "--policy", str(checkpoint), "--out", str(tmp_path / "x"), "--dtype", "int8"])
     assert res.exit_code == 2 and "weights_dtype must be one of float32, float16, bfloat16" in res.stderr
+
+
+def test_two_workers_give_the_same_episodes_as_one(checkpoint, tmp_path):
+    cli = CliRunner()
+    args = lambda out, w: ["run", "--policy", str(checkpoint), "--tasks", "reach-v3", "--solver", "euler:n=2",
+                           "--solver", "probeflow", "--episodes", "2", "--seeds", "0,1", "--max-steps", "16",
+                           "--workers", str(w), "--out", str(out)]
+    for w in (1, 2):
+        res = cli.invoke(app, args(tmp_path / f"w{w}", w))
+        assert res.exit_code == 0, res.output
+    load = lambda out: sorted(
+        (r["task"], r["seed"], r["episode"], r["solver"], r["success"], r["env_steps"], r["chunk_nfe"], r["chunk_similarity"])
+        for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines()))
+    one, two = load(tmp_path / "w1"), load(tmp_path / "w2")
+    assert len(one) == 8 and one == two
+    res = cli.invoke(app, args(tmp_path / "w0", 0))
+    assert res.exit_code == 2 and "--workers must be >= 1" in res.stderr and not (tmp_path / "w0").exists()
+
+
+def test_a_task_the_policy_was_not_trained_on_is_refused_up_front(checkpoint, tmp_path):
+    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--tasks", "push-v3", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "was not trained on push-v3" in res.stderr and not (tmp_path / "r").exists()
+
+
+def test_sweep_writes_a_normal_run_directory(checkpoint, tmp_path):
+    res = CliRunner().invoke(app, ["sweep", "probe-dt", "--values", "0.3,0.7", "--policy", str(checkpoint),
+                                   "--episodes", "1", "--seeds", "0", "--max-steps", "10", "--out", str(tmp_path / "s")])
+    assert res.exit_code == 0, res.output
+    solvers = json.loads((tmp_path / "s" / "manifest.json").read_text())["config"]["solvers"]
+    assert solvers == ["probeflow:probe_dt=0.3", "probeflow:probe_dt=0.7"]
+    assert len((tmp_path / "s" / "episodes.jsonl").read_text().splitlines()) == 2
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["epsilon", "--values", "0.004,0"], "epsilon must be > 0"),
+        (["probe-dt", "--values", "0.5,1.5"], r"probe_dt must be in (0, 1)"),
+        (["epsilon", "--values", "a,b"], "--values must be comma-separated numbers"),
+        (["temperature", "--values", "1"], "unknown sweep 'temperature'"),
+        (["epsilon", "--values", "0.1", "--base", "euler:n=3"], "--base must be a probeflow spec"),
+    ],
+)
+def test_bad_sweeps_are_refused(checkpoint, tmp_path, args, message):
+    res = CliRunner().invoke(app, ["sweep", *args, "--policy", str(checkpoint), "--out", str(tmp_path / "s")])
+    assert res.exit_code == 2 and message in res.stderr and not (tmp_path / "s").exists()

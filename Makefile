@@ -18,8 +18,10 @@ $(VENV)/.installed: pyproject.toml Makefile
 
 install: $(VENV)/.installed
 
+# The main job: the bundled multimodal policy on its MetaWorld tasks, the paper's solver set, 10 episodes x 5
+# seeds, two worker processes. Results go to runs/default; rerunning resumes (and just prints when done).
 run: $(VENV)/.installed
-	$(PY) benchmarks/solver_overhead.py
+	$(VENV)/bin/probeflow-eval run --workers 2 --out runs/default
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

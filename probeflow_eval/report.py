@@ -140,4 +140,56 @@ def _plots(records: list[dict[str, Any]], summaries: list[SolverSummary], out: P
         fig.savefig(path, dpi=120)
         plt.close(fig)
         made.append(("ProbeFlow S and N histograms", path))
+    if probe:  # the paper's Fig. 3: where along an episode ProbeFlow spends its steps
+        solver = probe[-1].solver
+        shown = {}
+        for r in records:
+            if r["solver"] == solver and r["success"] and r["task"] not in shown and r.get("chunk_steps"):
+                shown[r["task"]] = r
+        fig, ax = plt.subplots(figsize=(7, 3))
+        for task, r in list(shown.items())[:4]:
+            ax.step(range(len(r["chunk_steps"])), r["chunk_steps"], where="post", label=f"{task} (seed {r['seed']}, ep {r['episode']})")
+        ax.set_xlabel("action chunk along the episode")
+        ax.set_ylabel("steps N")
+        ax.set_title(f"Step allocation along an episode: {solver}")
+        ax.legend(fontsize=7)
+        path = out.with_name(out.stem + "_allocation.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        made.append(("step allocation along an episode", path))
+    sweep = _probe_dt_sweep(summaries)
+    if sweep:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        xs = [x for x, _ in sweep]
+        ax.plot(xs, [100 * s.success_mean for _, s in sweep], "o-", color="tab:blue", label="success %")
+        ax.set_xlabel("probe_dt")
+        ax.set_ylabel("success % (mean over seeds)", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.plot(xs, [s.steps for _, s in sweep], "s--", color="tab:orange", label="avg steps N")
+        ax2.set_ylabel("avg steps N", color="tab:orange")
+        ax.set_title("Probe horizon ablation")
+        path = out.with_name(out.stem + "_probe_dt.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        made.append(("probe_dt ablation", path))
     return made
+
+
+def _probe_dt_sweep(summaries: list[SolverSummary]) -> list[tuple[float, SolverSummary]]:
+    """ProbeFlow runs that differ only in probe_dt, sorted by it (the paper's Fig. 4); else empty."""
+    from probeflow_eval.solvers import make_solver
+
+    points, rest = [], set()
+    for s in summaries:
+        try:
+            solver = make_solver(s.solver)
+        except ValueError:
+            return []
+        if solver.name != "probeflow":
+            continue
+        options = dict(vars(solver))
+        points.append((options.pop("probe_dt"), s))
+        rest.add(tuple(sorted(options.items())))
+    return sorted(points, key=lambda p: p[0]) if len(points) >= 2 and len(rest) == 1 else []

@@ -158,6 +158,10 @@ def test_sweep_writes_a_normal_run_directory(checkpoint, tmp_path):
     solvers = json.loads((tmp_path / "s" / "manifest.json").read_text())["config"]["solvers"]
     assert solvers == ["probeflow:probe_dt=0.3", "probeflow:probe_dt=0.7"]
     assert len((tmp_path / "s" / "episodes.jsonl").read_text().splitlines()) == 2
+    pytest.importorskip("matplotlib")
+    res = CliRunner().invoke(app, ["report", "markdown", str(tmp_path / "s"), "--out", str(tmp_path / "r.md")])
+    assert res.exit_code == 0, res.output
+    assert "r_probe_dt.png" in (tmp_path / "r.md").read_text() and (tmp_path / "r_probe_dt.png").is_file()
 
 
 @pytest.mark.parametrize(

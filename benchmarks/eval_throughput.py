@@ -2,7 +2,7 @@
 
 Also the runner's own overhead per episode: episode wall time minus env-step time minus policy time.
 
-    python benchmarks/eval_throughput.py [--episodes 5] [--seeds 0,1,2,3]
+    python benchmarks/eval_throughput.py [--episodes 25] [--seeds 0,1,2,3]   (worker start-up is ~3 s: keep runs long)
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ def main() -> None:
     parser.add_argument("--policy", default="metaworld_wall_multimodal")
     parser.add_argument("--tasks", default="reach-wall-v3,pick-place-wall-v3")
     parser.add_argument("--solver", default="euler:n=10")
-    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--seeds", default="0,1,2,3")
     args = parser.parse_args()
     config = RunConfig("metaworld_mt50", tuple(args.tasks.split(",")), args.policy, (args.solver,), args.episodes,

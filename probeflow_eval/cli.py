@@ -185,6 +185,7 @@ _MAX_STEPS = typer.Option(500, "--max-steps", help="env step limit per episode")
 _ACTION_STEPS = typer.Option(None, "--n-action-steps", help="actions executed per chunk (default: the policy's)")
 _DEVICE = typer.Option("cpu", "--device", help="torch device")
 _WORKERS = typer.Option(1, "--workers", help="worker processes, one torch thread each (results do not depend on it)")
+_BACKEND = typer.Option("local", "--backend", help="local (worker processes) or ray (RAY_ADDRESS, else a local Ray)")
 
 
 @app.command("run")
@@ -199,13 +200,15 @@ def run_command(
     n_action_steps: int | None = _ACTION_STEPS,
     device: str = _DEVICE,
     workers: int = _WORKERS,
+    backend: str = _BACKEND,
+    videos: int = typer.Option(0, "--videos", help="GIFs of the first N episodes of the first seed, per task and solver (renders: slow)"),
     out: Path = typer.Option(Path("runs/default"), "--out", help="run directory (rerunning resumes it)"),
 ) -> None:
     """Evaluate a policy under several solvers on the same seeded episodes; prints the paper-style table."""
     from probeflow_eval.evaluate import DEFAULT_SOLVERS
 
     _execute(suite, tasks, policy, tuple(solver or DEFAULT_SOLVERS), episodes, seeds, max_steps, n_action_steps,
-             device, workers, out)
+             device, workers, backend, out, videos)
 
 
 #: sweep parameter -> the ProbeFlow option it sets
@@ -226,6 +229,7 @@ def sweep_command(
     n_action_steps: int | None = _ACTION_STEPS,
     device: str = _DEVICE,
     workers: int = _WORKERS,
+    backend: str = _BACKEND,
     out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
 ) -> None:
     """Sweep one ProbeFlow option (the paper's Tables III/IV and Fig. 4) into a normal run directory."""
@@ -246,7 +250,7 @@ def sweep_command(
             make_solver(spec)  # epsilon <= 0, probe_dt outside (0, 1): refused before anything runs
     except ValueError as err:
         raise _fail(err) from None
-    _execute(suite, tasks, policy, specs, episodes, seeds, max_steps, n_action_steps, device, workers,
+    _execute(suite, tasks, policy, specs, episodes, seeds, max_steps, n_action_steps, device, workers, backend,
              out or Path(f"runs/sweep_{parameter}"))
 
 
@@ -257,8 +261,12 @@ def _floats(value: str, what: str) -> list[float]:
         raise ValueError(f"{what} must be comma-separated numbers, got {value!r}") from None
 
 
-def _execute(suite, tasks, policy, solvers, episodes, seeds, max_steps, n_action_steps, device, workers, out) -> None:
+def _execute(suite, tasks, policy, solvers, episodes, seeds, max_steps, n_action_steps, device, workers, backend, out,
+             videos: int = 0) -> None:
     """Validate everything, then evaluate; bad input is one stderr line and exit 2, with nothing written."""
+    from probeflow_eval.envs import MissingDependencyError
+    from probeflow_eval.evaluate import BACKENDS
+
     try:
         from probeflow_eval.aggregate import markdown_table, per_task_table
         from probeflow_eval.envs import resolve_tasks
@@ -276,10 +284,13 @@ def _execute(suite, tasks, policy, solvers, episodes, seeds, max_steps, n_action
             raise ValueError(f"--seeds must be a comma-separated list of ints, got {seeds!r}") from None
         if workers < 1:
             raise ValueError(f"--workers must be >= 1, got {workers}")
+
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown --backend {backend!r}; expected one of: {', '.join(BACKENDS)}")
         config = RunConfig(suite, tuple(task_list), policy, tuple(solvers), episodes, seed_list, max_steps,
-                           n_action_steps, device)
-        summaries = evaluate(config, out, workers=workers)
-    except (ValueError, FileNotFoundError, PermissionError) as err:
+                           n_action_steps, device, videos)
+        summaries = evaluate(config, out, workers=workers, backend=backend)
+    except (ValueError, FileNotFoundError, PermissionError, MissingDependencyError) as err:
         raise _fail(err) from None
     typer.echo(markdown_table(summaries) + "\n\n" + per_task_table(summaries) + f"\n\nresults: {out}")
 

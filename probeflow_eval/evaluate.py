@@ -36,6 +36,7 @@ class RunConfig:
     max_steps: int = 500
     n_action_steps: int | None = None  # None: the policy's own
     device: str = "cpu"
+    videos: int = 0  # record the first this-many episodes of the first seed, per task and solver
 
     def __post_init__(self) -> None:
         from probeflow_eval.envs import get_suite
@@ -49,6 +50,8 @@ class RunConfig:
             raise ValueError(f"seeds must be distinct ints in 0..99, got {list(self.seeds)}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.videos < 0:
+            raise ValueError(f"videos must be >= 0, got {self.videos}")
         if not self.solvers:
             raise ValueError("give at least one --solver spec, e.g. euler:n=10")
         if len(set(self.solvers)) != len(self.solvers):
@@ -69,11 +72,14 @@ class RunConfig:
         args += ["--episodes", str(self.episodes), "--seeds", ",".join(map(str, self.seeds)), "--max-steps", str(self.max_steps)]
         if self.n_action_steps is not None:
             args += ["--n-action-steps", str(self.n_action_steps)]
-        args += ["--device", self.device, "--out", str(out)]
+        args += ["--device", self.device] + (["--videos", str(self.videos)] if self.videos else []) + ["--out", str(out)]
         return " ".join(shlex.quote(a) for a in args)
 
     def to_json(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        data = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        if not self.videos:
+            del data["videos"]  # absent means none, so run directories made before the option still resume
+        return data
 
 
 def _git_revision() -> str | None:
@@ -156,7 +162,7 @@ class Unit:
 class Worker:
     """Owns one policy copy and one env per task (built once, reused across episodes); runs units."""
 
-    def __init__(self, config: RunConfig) -> None:
+    def __init__(self, config: RunConfig, video_dir: Path | None = None) -> None:
         from probeflow_eval.policies import load_policy, set_single_thread
         from probeflow_eval.solvers import make_solver
 
@@ -168,25 +174,39 @@ class Worker:
         self.policy.warmup()
         self.solvers = {spec: make_solver(spec) for spec in config.solvers}
         self.envs: dict[str, Any] = {}
+        self.video_envs: dict[str, Any] = {}
+        self.video_dir = video_dir
+
+    def _env(self, task: str, video: bool) -> Any:
+        from probeflow_eval.envs import make_env
+
+        envs = self.video_envs if video else self.envs
+        if task not in envs:
+            extra = {"render_mode": "rgb_array"} if video else {}
+            envs[task] = make_env(self.config.suite, task, max_episode_steps=self.config.max_steps, **extra)
+        return envs[task]
 
     def run(self, unit: Unit, done: frozenset, emit) -> None:
-        from probeflow_eval.envs import make_env
         from probeflow_eval.rollout import run_episode
 
         c = self.config
-        if unit.task not in self.envs:
-            self.envs[unit.task] = make_env(c.suite, unit.task, max_episode_steps=c.max_steps)
-        env = self.envs[unit.task]
         for episode in unit.episodes:
             for spec, solver in self.solvers.items():
                 if (unit.task, unit.seed, episode, spec) in done:
                     continue
+                video = self.video_dir is not None and unit.seed == c.seeds[0] and episode < c.videos
+                frames: list = []
                 self.policy.solver = solver
-                rec = run_episode(env, self.policy, suite=c.suite, task=unit.task, seed=unit.seed, episode=episode, solver=spec)
+                rec = run_episode(self._env(unit.task, video), self.policy, suite=c.suite, task=unit.task, seed=unit.seed,
+                                  episode=episode, solver=spec, on_frame=frames.append if video else None)
+                if video:
+                    from probeflow_eval.video import write_video
+
+                    write_video(self.video_dir / f"{unit.task}__{spec}__seed{unit.seed}_ep{episode}.gif", frames)
                 emit(rec.to_json())
 
     def close(self) -> None:
-        for env in self.envs.values():
+        for env in [*self.envs.values(), *self.video_envs.values()]:
             env.close()
 
 
@@ -194,9 +214,9 @@ _WORKER: Worker | None = None
 _QUEUE: Any = None
 
 
-def _init_worker(config: RunConfig, queue: Any) -> None:
+def _init_worker(config: RunConfig, queue: Any, video_dir: Path | None) -> None:
     global _WORKER, _QUEUE
-    _WORKER, _QUEUE = Worker(config), queue
+    _WORKER, _QUEUE = Worker(config, video_dir), queue
 
 
 def _run_unit(unit: Unit, done: frozenset) -> Unit:
@@ -227,10 +247,15 @@ def failed_record(config: RunConfig, unit: Unit, episode: int, solver: str, erro
                          solver_ms=nan, total_ms=nan, env_ms=nan, wall_s=0.0, error=error).to_json()
 
 
-def evaluate(config: RunConfig, out: str | Path, workers: int = 1, progress: bool = True) -> list[SolverSummary]:
+BACKENDS = ("local", "ray")
+
+
+def evaluate(config: RunConfig, out: str | Path, workers: int = 1, progress: bool = True,
+             backend: str = "local") -> list[SolverSummary]:
     """Run every unit not yet done (resuming ``out``); per-episode records are flushed as they arrive.
 
-    With ``workers > 1`` units run in that many processes (spawned, one torch thread each). Episode seeds
+    With ``workers > 1`` units run in that many processes (spawned, one torch thread each); ``backend="ray"``
+    runs them on Ray actors instead (a cluster from ``RAY_ADDRESS``, else a local one on loopback). Episode seeds
     fix scenes and noise, so records do not depend on the number of workers or the order units finish in.
     A unit whose worker dies is retried once in a fresh pool; after that its missing episodes are recorded
     as failed, with the error.
@@ -241,6 +266,12 @@ def evaluate(config: RunConfig, out: str | Path, workers: int = 1, progress: boo
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; expected one of: {', '.join(BACKENDS)}")
+    if backend == "ray":
+        from probeflow_eval.envs import require
+
+        require("ray", extra="ray")
     out = Path(out)
     set_single_thread()  # before the manifest, which records the thread count
     done = prepare_run_dir(out, config)
@@ -262,15 +293,20 @@ def evaluate(config: RunConfig, out: str | Path, workers: int = 1, progress: boo
             bar.update(handle, advance=1, description=f"{rec['task']} seed {rec['seed']}", sr=sr)
 
         units = make_units(config, done)
-        if workers == 1 or len(units) <= 1:
-            worker = Worker(config)
+        video_dir = out / "videos" if config.videos else None
+        if backend == "ray":
+            from probeflow_eval._ray import run_on_ray
+
+            run_on_ray(config, units, done, workers, write, video_dir)
+        elif workers == 1 or len(units) <= 1:
+            worker = Worker(config, video_dir)
             try:
                 for unit in units:
                     worker.run(unit, frozenset(done), write)
             finally:
                 worker.close()
         else:
-            _run_pool(config, units, done, workers, write)
+            _run_pool(config, units, done, workers, write, video_dir)
     summaries = summarize(read_episodes(out))
     order = {s: i for i, s in enumerate(config.solvers)}
     summaries.sort(key=lambda s: order.get(s.solver, len(order)))
@@ -278,7 +314,7 @@ def evaluate(config: RunConfig, out: str | Path, workers: int = 1, progress: boo
     return summaries
 
 
-def _run_pool(config: RunConfig, units: list[Unit], done: set[tuple], workers: int, write) -> None:
+def _run_pool(config: RunConfig, units: list[Unit], done: set[tuple], workers: int, write, video_dir: Path | None) -> None:
     import multiprocessing as mp
     import queue as queue_lib
     from concurrent.futures import ProcessPoolExecutor, wait
@@ -288,7 +324,7 @@ def _run_pool(config: RunConfig, units: list[Unit], done: set[tuple], workers: i
         records = ctx.Queue()
         failed: list[tuple[Unit, str]] = []
         with ProcessPoolExecutor(min(workers, len(units)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(config, records)) as pool:
+                                 initargs=(config, records, video_dir)) as pool:
             pending = {pool.submit(_run_unit, unit, frozenset(done)): unit for unit in units}
             while pending:
                 try:

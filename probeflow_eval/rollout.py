@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -70,20 +71,28 @@ def _mean(values: list[float]) -> float:
     return float(np.mean(values)) if values else math.nan
 
 
-def run_episode(env: Any, policy: Policy, *, suite: str, task: str, seed: int, episode: int, solver: str) -> EpisodeRecord:
-    """One episode; an env or policy error is recorded in ``error`` (the episode counts as a failure)."""
+def run_episode(env: Any, policy: Policy, *, suite: str, task: str, seed: int, episode: int, solver: str,
+                on_frame: Callable[[np.ndarray], None] | None = None) -> EpisodeRecord:
+    """One episode; an env or policy error is recorded in ``error`` (the episode counts as a failure).
+
+    ``on_frame``, if given, receives ``env.render()`` after the reset and after every step (for videos).
+    """
     scene = episode_seed(seed, episode)
     started = time.perf_counter()
     env_time, steps, success, error = 0.0, 0, False, None
     policy.reset(seed=scene, task=task)
     try:
         obs, info = env.reset(seed=scene)
+        if on_frame is not None:
+            on_frame(env.render())
         while True:
             action = policy.act(obs)
             t0 = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(action)
             env_time += time.perf_counter() - t0
             steps += 1
+            if on_frame is not None:
+                on_frame(env.render())
             success = success or bool(info.get("is_success", False))
             if not np.all(np.isfinite(obs["state"])):
                 raise FloatingPointError(f"the simulator returned a non-finite state at step {steps}")

@@ -177,3 +177,36 @@ def test_sweep_writes_a_normal_run_directory(checkpoint, tmp_path):
 def test_bad_sweeps_are_refused(checkpoint, tmp_path, args, message):
     res = CliRunner().invoke(app, ["sweep", *args, "--policy", str(checkpoint), "--out", str(tmp_path / "s")])
     assert res.exit_code == 2 and message in res.stderr and not (tmp_path / "s").exists()
+
+
+@pytest.mark.slow
+def test_ray_backend_gives_the_same_episodes(checkpoint, tmp_path):
+    pytest.importorskip("ray")
+    cli = CliRunner()
+    args = lambda out, *extra: ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--solver", "probeflow",
+                                "--episodes", "2", "--seeds", "0,1", "--max-steps", "12", "--out", str(out), *extra]
+    assert cli.invoke(app, args(tmp_path / "local")).exit_code == 0
+    res = cli.invoke(app, args(tmp_path / "ray", "--backend", "ray", "--workers", "2"))
+    assert res.exit_code == 0, res.output
+    load = lambda out: sorted(
+        (r["task"], r["seed"], r["episode"], r["solver"], r["success"], r["env_steps"], r["chunk_nfe"])
+        for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines()))
+    assert load(tmp_path / "local") == load(tmp_path / "ray") and len(load(tmp_path / "ray")) == 8
+
+
+def test_unknown_backend_is_refused(checkpoint, tmp_path):
+    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--backend", "slurm", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "unknown --backend 'slurm'" in res.stderr and not (tmp_path / "r").exists()
+
+
+def test_videos_of_the_first_episodes(checkpoint, tmp_path):
+    pytest.importorskip("PIL")
+    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--episodes", "2",
+                                   "--seeds", "0,1", "--max-steps", "3", "--videos", "1", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    gifs = sorted(p.name for p in (tmp_path / "r" / "videos").iterdir())
+    assert gifs == ["reach-v3__euler:n=2__seed0_ep0.gif"]
+    from PIL import Image
+
+    with Image.open(tmp_path / "r" / "videos" / gifs[0]) as gif:
+        assert gif.n_frames == 4  # the reset frame + 3 steps

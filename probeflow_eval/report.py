@@ -115,11 +115,7 @@ def _plots(records: list[dict[str, Any]], summaries: list[SolverSummary], out: P
     ax.set_ylabel("success % (mean ± std over seeds)")
     ax.set_title("Success vs solver latency")
     ax.grid(alpha=0.3)
-    path = out.with_name(out.stem + "_pareto.png")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    made.append(("success vs solver latency", path))
+    made.append(_save(fig, out, "_pareto", "success vs solver latency"))
     probe = [s for s in summaries if any(r["solver"] == s.solver and r.get("chunk_similarity") and r["chunk_similarity"][0] is not None
                                           and not math.isnan(r["chunk_similarity"][0]) for r in records)]
     if probe:
@@ -135,11 +131,7 @@ def _plots(records: list[dict[str, Any]], summaries: list[SolverSummary], out: P
         a1.legend(fontsize=7)
         a1.set_title("Probe dissimilarity")
         a2.set_title("Step allocation")
-        path = out.with_name(out.stem + "_probe.png")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        made.append(("ProbeFlow S and N histograms", path))
+        made.append(_save(fig, out, "_probe", "ProbeFlow S and N histograms"))
     if probe:  # the paper's Fig. 3: where along an episode ProbeFlow spends its steps
         solver = probe[-1].solver
         shown = {}
@@ -153,11 +145,7 @@ def _plots(records: list[dict[str, Any]], summaries: list[SolverSummary], out: P
         ax.set_ylabel("steps N")
         ax.set_title(f"Step allocation along an episode: {solver}")
         ax.legend(fontsize=7)
-        path = out.with_name(out.stem + "_allocation.png")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        made.append(("step allocation along an episode", path))
+        made.append(_save(fig, out, "_allocation", "step allocation along an episode"))
     sweep = _probe_dt_sweep(summaries)
     if sweep:
         fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -169,12 +157,19 @@ def _plots(records: list[dict[str, Any]], summaries: list[SolverSummary], out: P
         ax2.plot(xs, [s.steps for _, s in sweep], "s--", color="tab:orange", label="avg steps N")
         ax2.set_ylabel("avg steps N", color="tab:orange")
         ax.set_title("Probe horizon ablation")
-        path = out.with_name(out.stem + "_probe_dt.png")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        made.append(("probe_dt ablation", path))
+        made.append(_save(fig, out, "_probe_dt", "probe_dt ablation"))
     return made
+
+
+def _save(fig: Any, out: Path, suffix: str, name: str) -> tuple[str, Path]:
+    """Save a figure as ``<report stem><suffix>.png`` beside the report; returns (caption, path)."""
+    import matplotlib.pyplot as plt
+
+    path = out.with_name(out.stem + suffix + ".png")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return name, path
 
 
 def _probe_dt_sweep(summaries: list[SolverSummary]) -> list[tuple[float, SolverSummary]]:

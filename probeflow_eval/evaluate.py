@@ -42,8 +42,8 @@ class RunConfig:
         from probeflow_eval.envs import get_suite
         from probeflow_eval.solvers import make_solver
 
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if not 1 <= self.episodes <= 1000:
+            raise ValueError(f"episodes must be in 1..1000 (per task and seed), got {self.episodes}")
         if not self.seeds:
             raise ValueError("seeds must list at least one seed, e.g. 0,1,2,3,4")
         if len(set(self.seeds)) != len(self.seeds) or any(not 0 <= s < 100 for s in self.seeds):

@@ -78,7 +78,8 @@ def test_same_seed_same_scene_and_noise_for_every_solver(checkpoint, tmp_path):
         (["--seeds", "0,x"], "--seeds must be a comma-separated list of ints"),
         (["--tasks", "reach-v9"], "'reach-v9'; expected one of"),
         (["--suite", "metaworld"], "unknown env suite 'metaworld'"),
-        (["--episodes", "0"], "episodes must be >= 1"),
+        (["--episodes", "0"], "episodes must be in 1..1000"),
+        (["--episodes", "1001"], "episodes must be in 1..1000"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_nothing_written(checkpoint, tmp_path, extra, message):

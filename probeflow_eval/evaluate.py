@@ -14,6 +14,7 @@ import math
 import os
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -345,6 +346,9 @@ def _run_pool(config: RunConfig, units: list[Unit], done: set[tuple], workers: i
         units = [unit for unit, _ in failed]
         if not units:
             return
+        if attempt == 1:
+            print(f"warning: {len(units)} unit(s) lost their worker ({failed[0][1]}); retrying them once in a fresh pool",
+                  file=sys.stderr, flush=True)
     for unit, error in failed:
         for episode in unit.episodes:
             for spec in config.solvers:

@@ -211,3 +211,48 @@ def test_videos_of_the_first_episodes(checkpoint, tmp_path):
 
     with Image.open(tmp_path / "r" / "videos" / gifs[0]) as gif:
         assert gif.n_frames == 4  # the reset frame + 3 steps
+
+
+def _spawned_workers(parent: int) -> list[int]:
+    """PIDs of the multiprocessing workers (not the resource tracker) started by ``parent``."""
+    from pathlib import Path
+
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ")
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == parent and b"spawn_main" in cmd:
+            pids.append(int(proc.name))
+    return pids
+
+
+@pytest.mark.slow
+def test_a_killed_worker_is_retried_and_nothing_is_lost_or_doubled(checkpoint, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "probeflow_eval.cli", "run", "--policy", str(checkpoint), "--solver", "euler:n=2",
+           "--episodes", "6", "--seeds", "0,1,2", "--max-steps", "40", "--workers", "2", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "MUJOCO_GL": "egl"})
+    deadline = time.time() + 120
+    while time.time() < deadline and not ((out / "episodes.jsonl").exists() and (out / "episodes.jsonl").read_text()):
+        time.sleep(0.2)
+    workers = _spawned_workers(proc.pid)
+    assert workers, "no worker process found"
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 0, err.decode()[-2000:]
+    assert "retrying them once in a fresh pool" in err.decode()
+    records = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    keys = [(r["seed"], r["episode"]) for r in records]
+    assert sorted(keys) == [(s, e) for s in range(3) for e in range(6)]  # every episode once
+    assert all(r["error"] is None for r in records)  # the retry ran them for real

@@ -107,7 +107,13 @@ def _versions() -> dict[str, str | None]:
 
 def prepare_run_dir(out: Path, config: RunConfig) -> set[tuple]:
     """Create or reopen a run directory; returns the keys of episodes already done."""
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"cannot write the output directory {out}: {err.strerror or err}") from None
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text()).get("config")
@@ -130,7 +136,18 @@ def prepare_run_dir(out: Path, config: RunConfig) -> set[tuple]:
         tmp = manifest_path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(manifest, indent=2) + "\n")
         os.replace(tmp, manifest_path)
+    _drop_cut_tail(out / "episodes.jsonl")
     return {_key(r) for r in read_episodes(out)}
+
+
+def _drop_cut_tail(path: Path) -> None:
+    """A kill mid-write leaves a last line without its newline; drop it, or the next append would fuse with it."""
+    if not path.exists():
+        return
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with open(path, "r+b") as fh:
+            fh.truncate(data.rfind(b"\n") + 1)
 
 
 def _key(r: dict[str, Any]) -> tuple:

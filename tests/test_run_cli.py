@@ -256,3 +256,50 @@ def test_a_killed_worker_is_retried_and_nothing_is_lost_or_doubled(checkpoint, t
     keys = [(r["seed"], r["episode"]) for r in records]
     assert sorted(keys) == [(s, e) for s in range(3) for e in range(6)]  # every episode once
     assert all(r["error"] is None for r in records)  # the retry ran them for real
+
+
+def test_unwritable_output_directory_is_refused(checkpoint, tmp_path):
+    (tmp_path / "file").write_text("not a directory")
+    res = CliRunner().invoke(app, run_args(checkpoint, tmp_path / "file" / "run"))
+    assert res.exit_code == 2 and "cannot write the output directory" in res.stderr
+
+
+def test_a_line_cut_by_a_kill_is_run_again(checkpoint, tmp_path):
+    cli = CliRunner()
+    assert cli.invoke(app, run_args(checkpoint, tmp_path / "run")).exit_code == 0
+    path = tmp_path / "run" / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][: len(lines[-1]) // 2])  # killed mid-write
+    assert cli.invoke(app, run_args(checkpoint, tmp_path / "run")).exit_code == 0
+    from probeflow_eval.evaluate import read_episodes
+
+    records = read_episodes(tmp_path / "run")
+    assert sorted((r["solver"], r["episode"]) for r in records) == sorted(
+        (json.loads(x)["solver"], json.loads(x)["episode"]) for x in lines)
+
+
+def test_an_env_that_raises_is_recorded_and_the_run_goes_on(checkpoint):
+    import gymnasium as gym
+
+    from probeflow_eval.envs import make_env
+    from probeflow_eval.policies import load_policy
+    from probeflow_eval.rollout import run_episode
+
+    class Unstable(gym.Wrapper):  # fault injection around the real env
+        def reset(self, **kwargs):
+            self.steps = 0
+            return super().reset(**kwargs)
+
+        def step(self, action):
+            if self.steps >= 3:
+                raise RuntimeError("MuJoCo instability")
+            self.steps += 1
+            return super().step(action)
+
+    env = make_env("metaworld_mt50", "reach-v3", max_episode_steps=20)
+    policy = load_policy(checkpoint)
+    rec = run_episode(Unstable(env), policy, suite="metaworld_mt50", task="reach-v3", seed=0, episode=0, solver="euler:n=10")
+    assert rec.error == "RuntimeError: MuJoCo instability" and rec.success is False and rec.env_steps == 3
+    ok = run_episode(env, policy, suite="metaworld_mt50", task="reach-v3", seed=0, episode=1, solver="euler:n=10")
+    assert ok.error is None and ok.env_steps > 3
+    env.close()

@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 # torch is pinned: 2.13.0 is the CPU build on this disk; an unpinned torch pulls a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
-EXTRAS ?= dev,metaworld,train,plots,ray
+EXTRAS ?= dev,metaworld,libero,train,plots,ray
 export MUJOCO_GL ?= egl
 
 .PHONY: run test bench install clean

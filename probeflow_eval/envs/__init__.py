@@ -41,6 +41,46 @@ def _metaworld_mt50() -> Suite:
     return MetaWorldSuite()
 
 
+def _libero(name: str) -> Suite:
+    require("gymnasium", extra="libero")  # task lists are static; the sim is imported when an env is built
+    from probeflow_eval.envs.libero import LiberoSuite
+
+    return LiberoSuite(name)
+
+
+@register_suite("libero_spatial")
+def _libero_spatial() -> Suite:
+    return _libero("libero_spatial")
+
+
+@register_suite("libero_object")
+def _libero_object() -> Suite:
+    return _libero("libero_object")
+
+
+@register_suite("libero_goal")
+def _libero_goal() -> Suite:
+    return _libero("libero_goal")
+
+
+@register_suite("libero_10")
+def _libero_10() -> Suite:
+    return _libero("libero_10")
+
+
+@register_suite("libero_90")
+def _libero_90() -> Suite:
+    return _libero("libero_90")
+
+
+@register_suite("robosuite_tasks")
+def _robosuite_tasks() -> Suite:
+    require("gymnasium", extra="libero")
+    from probeflow_eval.envs.robosuite_tasks import RobosuiteSuite
+
+    return RobosuiteSuite()
+
+
 def list_suites() -> list[str]:
     return SUITES.names()
 

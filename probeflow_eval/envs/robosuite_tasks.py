@@ -1,0 +1,97 @@
+"""robosuite 1.4.0's own single-arm tasks (Panda, OSC_POSE) behind the shared env interface.
+
+A lighter, LIBERO-style suite: the same robot, controller, observation layout and action space as LIBERO, in
+scenes that build in about a second. Scenes come from robosuite's own placement samplers (and its joint
+initialisation noise), which draw from numpy's *global* RNG in robosuite 1.4; ``reset(seed=s)`` seeds that RNG
+with ``s`` for the reset only and restores it afterwards, so episode ``s`` is the same scene every time.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from probeflow_eval.envs._suite import Suite, require
+from probeflow_eval.envs.libero import EXTRA, LiberoSuite, RobosuiteEnv
+
+#: robosuite env name -> instruction. Three of robomimic's tasks (Lift, Can, Square), plus Stack and Door.
+INSTRUCTIONS: dict[str, str] = {
+    "Lift": "lift the red cube",
+    "Stack": "stack the red cube on top of the green cube",
+    "PickPlaceCan": "pick up the can and put it into its compartment of the bin",
+    "NutAssemblySquare": "fit the square nut onto the square peg",
+    "Door": "open the door",
+}
+
+#: diffusion_policy's rollout horizon for robomimic's proficient-human Lift, Can and Square; used for all five.
+MAX_EPISODE_STEPS = 400
+
+
+class RobosuiteSuite(Suite):
+    """robosuite's Lift, Stack, PickPlaceCan, NutAssemblySquare and Door with a Panda arm."""
+
+    name = "robosuite_tasks"
+    options = {
+        **LiberoSuite.options,
+        "max_episode_steps": f"truncate after this many policy steps; default {MAX_EPISODE_STEPS}",
+        "settle_steps": "no-op steps after each reset, not counted as episode steps; default 0, as robomimic",
+    }
+
+    def tasks(self) -> list[str]:
+        return list(INSTRUCTIONS)
+
+    def instruction(self, task: str) -> str:
+        self.check_task(task)
+        return INSTRUCTIONS[task]
+
+    def _make(self, task: str, seed: int | None, **options: Any) -> RobosuiteTaskEnv:
+        return RobosuiteTaskEnv(task, seed=seed, **options)
+
+
+class RobosuiteTaskEnv(RobosuiteEnv):
+    """One robosuite task; ``reset(seed=s)`` draws the scene of episode ``s`` from robosuite's samplers."""
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        seed: int | None = None,
+        pixels: bool = False,
+        pixels_wrist: bool = False,
+        image_size: int | tuple[int, int] = 128,
+        max_episode_steps: int = MAX_EPISODE_STEPS,
+        terminate_on_success: bool = True,
+        settle_steps: int = 0,
+        render_mode: str | None = None,
+    ) -> None:
+        RobosuiteSuite().check_task(task)
+        self.task = task
+        super().__init__(
+            instruction=INSTRUCTIONS[task],
+            seed=seed,
+            pixels=pixels,
+            pixels_wrist=pixels_wrist,
+            image_size=image_size,
+            max_episode_steps=max_episode_steps,
+            terminate_on_success=terminate_on_success,
+            settle_steps=settle_steps,
+            render_mode=render_mode,
+        )
+
+    def _build(self, offscreen: bool) -> Any:
+        robosuite = require("robosuite", extra=EXTRA)
+
+        return robosuite.make(
+            self.task,
+            robots="Panda",
+            controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
+            has_renderer=False,
+            has_offscreen_renderer=offscreen,
+            use_camera_obs=False,  # cameras are rendered by _render_camera, once per step
+            reward_shaping=False,  # sparse: 1 at success, as LIBERO
+            control_freq=20,
+            hard_reset=False,
+            ignore_done=True,  # episode ends are ours; robosuite would refuse to step past its horizon
+        )
+
+    def _start(self, episode: int) -> dict[str, Any]:
+        return self._soft_reset(self._robosuite.reset, episode)  # resamples placements and joint noise

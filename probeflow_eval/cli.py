@@ -181,7 +181,7 @@ _TASKS = typer.Option(None, "--tasks", help="comma-separated tasks or groups, or
 _POLICY = typer.Option("metaworld_wall_multimodal", "--policy", help="a bundled policy name or a checkpoint directory")
 _EPISODES = typer.Option(10, "--episodes", help="episodes per task per seed")
 _SEEDS = typer.Option("0,1,2,3,4", "--seeds", help="comma-separated evaluation seeds")
-_MAX_STEPS = typer.Option(500, "--max-steps", help="env step limit per episode")
+_MAX_STEPS = typer.Option(None, "--max-steps", help="env step limit per episode (default: the suite's; MetaWorld 500, LIBERO 220-520)")
 _ACTION_STEPS = typer.Option(None, "--n-action-steps", help="actions executed per chunk (default: the policy's)")
 _DEVICE = typer.Option("cpu", "--device", help="torch device")
 _WORKERS = typer.Option(1, "--workers", help="worker processes, one torch thread each (results do not depend on it)")
@@ -274,7 +274,10 @@ def _execute(suite, tasks, policy, solvers, episodes, seeds, max_steps, n_action
         from probeflow_eval.policies import load_checkpoint
 
         _, _, policy_config = load_checkpoint(policy)
+        from probeflow_eval.envs import get_suite
+
         task_list = resolve_tasks(suite, tasks) if tasks else list(policy_config.tasks)
+        max_steps = get_suite(suite).default_max_steps() if max_steps is None else max_steps
         unknown = [t for t in task_list if policy_config.tasks and t not in policy_config.tasks]
         if unknown:
             raise ValueError(f"policy {policy!r} was not trained on {', '.join(unknown)}; it knows: {', '.join(policy_config.tasks)}")

@@ -303,3 +303,10 @@ def test_an_env_that_raises_is_recorded_and_the_run_goes_on(checkpoint):
     ok = run_episode(env, policy, suite="metaworld_mt50", task="reach-v3", seed=0, episode=1, solver="euler:n=10")
     assert ok.error is None and ok.env_steps > 3
     env.close()
+
+
+def test_each_suite_says_its_own_step_limit():
+    from probeflow_eval.envs import get_suite
+
+    assert get_suite("metaworld_mt50").default_max_steps() == 500
+    assert [get_suite(s).default_max_steps() for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] == [220, 280, 300, 520]

@@ -59,6 +59,10 @@ class Suite(abc.ABC):
     def tasks(self) -> list[str]:
         """Every task name, in the suite's canonical order."""
 
+    def default_max_steps(self) -> int:
+        """The suite's own episode step limit (what ``max_episode_steps`` defaults to)."""
+        return 500
+
     def groups(self) -> dict[str, list[str]]:
         """Named task subsets (e.g. difficulty levels); none by default."""
         return {}

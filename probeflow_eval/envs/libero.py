@@ -225,6 +225,9 @@ class LiberoSuite(Suite):
     def tasks(self) -> list[str]:
         return list(TASKS[self.name])
 
+    def default_max_steps(self) -> int:
+        return MAX_EPISODE_STEPS[self.name]
+
     def instruction(self, task: str) -> str:
         self.check_task(task)
         return instruction_of(task)

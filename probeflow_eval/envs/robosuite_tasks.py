@@ -39,6 +39,9 @@ class RobosuiteSuite(Suite):
     def tasks(self) -> list[str]:
         return list(INSTRUCTIONS)
 
+    def default_max_steps(self) -> int:
+        return MAX_EPISODE_STEPS
+
     def instruction(self, task: str) -> str:
         self.check_task(task)
         return INSTRUCTIONS[task]

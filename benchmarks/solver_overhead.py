@@ -185,8 +185,8 @@ def part_b(net, repeats: int) -> None:
     torch.testing.assert_close(loop_whole_batch(solver, net, x0, cond), out.x1, rtol=1e-4, atol=1e-5)
     print(f"\n(b) ProbeFlow B=32, epsilon={epsilon:.3g}: N histogram {hist}, mean N {n.float().mean():.2f}, "
           f"NFE {int(out.nfe.sum())} rows in {out.calls} calls; one bare forward B=32 = {times['forward B=32'] * 1e3:.3f} ms")
-    print(f"| way | ms | / ((max N + 1) x forward B=32) |")
-    print(f"|---|---:|---:|")
+    print("| way | ms | / ((max N + 1) x forward B=32) |")
+    print("|---|---:|---:|")
     for name in list(cases)[1:]:
         print(f"| {name} | {times[name] * 1e3:.3f} | {times[name] / budget:.3f} |")
 

@@ -56,6 +56,19 @@ def _metaworld_expert(task: str) -> BaseExpert:
     return expert_policy(task)
 
 
+def _libero_expert(suite: str) -> Callable[[str], BaseExpert]:
+    def factory(task: str) -> BaseExpert:
+        from probeflow_eval.experts.libero import libero_base_expert  # imports the LIBERO wrapper: lazily
+
+        return libero_base_expert(suite, task)
+
+    return factory
+
+
+for _suite in ("libero_object", "libero_spatial"):
+    BASE_EXPERTS.register(_suite)(_libero_expert(_suite))
+
+
 def _metaworld_first_target(task: str, state: np.ndarray) -> np.ndarray:
     """Where the scripted expert heads first: the goal for reach tasks, else the object (obs[4:7])."""
     return state[-3:] if task.startswith("reach") else state[4:7]

@@ -1,0 +1,334 @@
+"""A scripted pick-and-place expert for LIBERO, on privileged state (object poses) and OSC_POSE deltas.
+
+Supported: ``libero_object`` ("pick up the X and place it in the basket") and ``libero_spatial`` ("pick up the
+black bowl ... and place it on the plate"). Which object to pick and where to put it come from the task's BDDL
+file (``obj_of_interest`` and the goal ``(In obj region)`` / ``(On obj target)``), so the right one of several
+identical bowls is picked; the names index ``env.state_layout``.
+
+A state machine: above the object -> down to grasp height -> close (wait) -> lift -> above the container ->
+down -> open -> back up. Position actions are ``clip(gain * error, -1, 1)``; orientation actions are 0. Descents
+end within a tolerance or when the hand stalls (it rests on the object or the table); while holding, the
+controller lags ~1 cm under the load, so the carry phases use looser tolerances.
+
+>>> env = make_env("libero_object", task, seed=0)
+>>> expert = make_libero_expert(task, env.state_layout)
+>>> obs, _ = env.reset(); expert.reset(obs["state"], episode=0)
+>>> action = expert.get_action(obs["state"])
+
+Measured (``terminate_on_success=True``, suite step budgets, 2-core CPU): ``libero_object`` 50/50 over its 10
+tasks x init states 0-4 (every task 5/5), and 150/150 over init states 5-19 (success comes after ~105-130 steps, ~2 s per episode); ``libero_spatial``
+39/50 over init states 0-4: 5/5 on tasks 0, 1, 2, 3, 5, 7, 8; 3/5 on task 9 (bowl on the wooden cabinet); 1/5 on
+task 6 (next to the cookie box: the hand is blocked on its way over the bowl); 0/5 on task 4 (bowl in the top
+drawer: it would have to come out of the drawer first; the lift catches on the cabinet).
+
+``expert.reset`` is optional: a jump of the hand or the target between two calls (a new episode) resets the
+state machine too, so the expert also works as a plain ``BaseExpert`` (``get_action`` only).
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+from collections.abc import Sequence
+
+import numpy as np
+
+from probeflow_eval.envs.libero import TASKS
+
+SUPPORTED_SUITES = ("libero_object", "libero_spatial")
+
+#: Width (m) of each libero_object object across the fingers (world y, the closing direction of the fingers with
+#: the hand's home orientation), from the collision geometry in its init states. Before the descent the fingers
+#: close to this plus ``aperture_margin``, so they do not land on a neighbouring object.
+OBJECT_WIDTH = {
+    "alphabet_soup": 0.063,
+    "cream_cheese": 0.043,
+    "salad_dressing": 0.052,
+    "bbq_sauce": 0.047,
+    "ketchup": 0.057,
+    "tomato_sauce": 0.062,
+    "butter": 0.040,
+    "milk": 0.053,
+    "chocolate_pudding": 0.046,
+    "orange_juice": 0.053,
+}
+#: The flat boxes are ~8 cm long along world x: they can be gripped off-centre by up to this much, which moves the
+#: hand away from a close neighbour (the hand, wider than the fingers, otherwise lands on it).
+GRASP_SLACK_X = {"cream_cheese": 0.022, "butter": 0.02, "chocolate_pudding": 0.022}
+
+
+def _suite_of(task: str) -> str:
+    for suite in SUPPORTED_SUITES:
+        if task in TASKS[suite]:
+            return suite
+    raise ValueError(f"the LIBERO expert supports the tasks of {', '.join(SUPPORTED_SUITES)}, got {task!r}")
+
+
+@functools.cache
+def _bddl_objects(suite: str, task: str) -> tuple[str, str]:
+    """(object to pick, object to place it in/on) from the task's BDDL goal, e.g. ('akita_black_bowl_1', 'plate_1')."""
+    import contextlib
+    import io
+    import os
+
+    from libero.libero import benchmark, get_libero_path
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        bench = benchmark.get_benchmark_dict()[suite]()
+    info = bench.get_task(bench.get_task_names().index(task))
+    path = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
+    with open(path) as f:
+        text = f.read()
+    goal = re.search(r"\(:goal\s*\(And\s*\((In|On)\s+([^\s()]+)\s+([^\s()]+)\s*\)", text, re.IGNORECASE)
+    if goal is None:
+        raise ValueError(f"no (In|On obj target) goal in {path}")
+    obj, target = goal.group(2), goal.group(3)
+    target = re.sub(r"_contain_region$", "", target)
+    return obj, target
+
+
+def _task_objects(suite: str, task: str) -> tuple[str, str]:
+    try:
+        return _bddl_objects(suite, task)
+    except ImportError:  # no LIBERO: fall back to the instruction (libero_object's names are unique)
+        m = re.match(r"pick_up_the_(.+)_and_place_it_in_the_basket$", task)
+        if m is None:
+            raise
+        return f"{m.group(1)}_1", "basket_1"
+
+
+class LiberoPickPlaceExpert:
+    """Pick ``obj`` and place it in/on ``target``; both are object names of ``layout`` (``{name}_pos`` entries)."""
+
+    n_modes = 1
+
+    def __init__(
+        self,
+        layout: Sequence[tuple[str, int]],
+        obj: str,
+        target: str,
+        *,
+        kind: str = "object",
+        gain: float = 12.0,
+        hover: float = 0.08,
+        carry_z: float = 0.30,
+        close_steps: int = 12,
+        open_steps: int = 8,
+        stall_steps: int = 6,
+        aperture_margin: float = 0.016,
+        max_retries: int = 2,
+        bowl_rim: float = 0.047,
+    ) -> None:
+        if kind not in ("object", "bowl"):
+            raise ValueError(f"kind must be 'object' or 'bowl', got {kind!r}")
+        self.bowl_rim = bowl_rim
+        offsets, i = {}, 0
+        for name, width in layout:
+            offsets[name] = slice(i, i + width)
+            i += width
+        for name in (obj, target):
+            if f"{name}_pos" not in offsets:
+                objects = sorted(k[:-4] for k in offsets if k.endswith("_pos") and "_to_" not in k)
+                raise ValueError(f"object {name!r} is not in the state layout; it has {', '.join(objects)}")
+        self.obj, self.target, self.kind = obj, target, kind
+        self._obj, self._tgt = offsets[f"{obj}_pos"], offsets[f"{target}_pos"]
+        self.gain, self.hover, self.carry_z = gain, hover, carry_z
+        self.close_steps, self.open_steps, self.stall_steps = close_steps, open_steps, stall_steps
+        width = OBJECT_WIDTH.get(re.sub(r"_\d+$", "", obj))
+        self.aperture = None if width is None else width + aperture_margin
+        self.max_retries = max_retries
+        self.slack_x = GRASP_SLACK_X.get(re.sub(r"_\d+$", "", obj), 0.0)
+        self._others = [
+            offsets[k]
+            for k in offsets
+            if k.endswith("_pos") and "_to_" not in k and k not in ("robot0_eef_pos", f"{obj}_pos", f"{target}_pos")
+        ]
+        self.mode = 0
+        self._last: np.ndarray | None = None
+        self._init(None)
+
+    def _init(self, state: np.ndarray | None) -> None:
+        self.phase, self._t, self._stall, self._best = "above", 0, 0, np.inf
+        self._hold_xy = None
+        self._retries = 0
+        self._obj_z0 = None if state is None else float(state[self._obj][2])
+        self._dx = 0.0  # grasp point offset along x, away from the nearest neighbour
+        self._dy = 0.0  # bowls: the rim, on the side (along the fingers' closing axis y) away from the neighbour
+        if state is not None and self.kind == "bowl":
+            obj = state[self._obj]
+            others = [state[o] for o in self._others] or [obj + np.array([0.0, -1.0, 0.0])]
+            near = min(others, key=lambda p: float(np.linalg.norm(p[:2] - obj[:2])))
+            self._dy = self.bowl_rim * (1.0 if obj[1] >= near[1] else -1.0)
+        if state is not None and self.slack_x > 0 and self._others:
+            obj = state[self._obj]
+            near = min((state[o] for o in self._others), key=lambda p: float(np.linalg.norm(p[:2] - obj[:2])))
+            if np.linalg.norm(near[:2] - obj[:2]) < 0.14:
+                self._dx = self.slack_x * (1.0 if obj[0] >= near[0] else -1.0)
+        self._grip_dz = 0.0  # hand z minus object z once grasped
+        self._half_h = None if state is None else max(float(state[self._obj][2]), 0.005)
+        self._last = None if state is None else state.copy()
+
+    def reset(self, state: np.ndarray, episode: int) -> None:
+        self.mode = 0
+        self._init(np.asarray(state, dtype=np.float64))
+
+    def _new_episode(self, state: np.ndarray) -> bool:
+        if self._last is None:
+            return True
+        return bool(
+            np.linalg.norm(state[:3] - self._last[:3]) > 0.06
+            or (self.phase in ("above", "descend") and np.linalg.norm(state[self._obj] - self._last[self._obj]) > 0.06)
+        )
+
+    def _next(self, phase: str) -> None:
+        self.phase, self._t, self._stall, self._best = phase, 0, 0, np.inf
+
+    def _stalled(self, err: float) -> bool:
+        """True after ``stall_steps`` steps without the error shrinking by 2 mm."""
+        if err < self._best - 0.002:
+            self._best, self._stall = err, 0
+        else:
+            self._stall += 1
+        return self._stall >= self.stall_steps
+
+    def _grasp_z(self, obj: np.ndarray) -> float:
+        if self.kind == "bowl":  # the wall, ~1.5 cm below the rim (LIBERO's bowls are ~5 cm tall)
+            return float(obj[2]) + 0.036
+        # cans, boxes and bottles: the middle, high enough for the fingertips to clear the floor
+        return max(float(obj[2]), 0.012)
+
+    def get_action(self, state: np.ndarray) -> np.ndarray:
+        state = np.asarray(state, dtype=np.float64)
+        if self._new_episode(state):
+            self._init(state)
+        self._last = state.copy()
+        hand, obj, tgt = state[:3], state[self._obj], state[self._tgt]
+        self._t += 1
+        grip = -1.0
+        goal = hand.copy()
+        if self.phase in ("above", "descend"):
+            grip = self._aperture_action(state)
+        if self.phase == "above":
+            # over the object's top (2x its initial centre height: it stands on the floor) with the fingertips,
+            # ~4 cm below the hand's site, clear of it
+            z0 = self._obj_z0 if self._obj_z0 is not None else float(obj[2])
+            if self.kind == "bowl":  # a bowl's position is its base, on the table
+                hover = z0 + 0.12
+            else:
+                hover = max(self._grasp_z(obj) + self.hover, 2.0 * z0 + 0.07, 0.15)
+            goal = np.array([obj[0] + self._dx, obj[1] + self._dy, hover])
+            if np.linalg.norm(goal[:2] - hand[:2]) < 0.008 and abs(goal[2] - hand[2]) < 0.03 or self._t > 80:
+                self._next("descend")
+        if self.phase == "descend":
+            goal = np.array([obj[0] + self._dx, obj[1] + self._dy, self._grasp_z(obj)])
+            err = abs(hand[2] - goal[2])
+            if err < 0.006 or self._stalled(err) or self._t > 50:
+                self._hold_xy = hand[:2].copy()
+                self._next("close")
+        if self.phase == "close":
+            goal = np.array([*self._hold_xy, self._grasp_z(obj)])
+            grip = 1.0
+            if self._t > self.close_steps:
+                self._grip_dz = float(hand[2] - obj[2])
+                self._next("lift")
+        if self.phase == "lift":
+            grip = 1.0
+            goal = np.array([*self._hold_xy, self._carry])
+            if (
+                hand[2] - self._grasp_z(obj) > 0.06
+                and obj[2] < self._obj_z0 + 0.02
+                and self._retries < self.max_retries
+            ):
+                self._retries += 1  # missed: open and try again
+                self._next("above")
+                grip = -1.0
+            elif hand[2] > self._carry - 0.03 or self._t > 60:
+                self._next("carry")
+        if self.phase == "carry":
+            grip = 1.0
+            goal = np.array([tgt[0], tgt[1], self._carry])
+            # the object lags/hangs off-centre: steer the object, not the hand, over the container
+            held = np.linalg.norm(hand[:2] - obj[:2]) < 0.05 and obj[2] > self._obj_z0 + 0.03
+            if not held and self._retries < self.max_retries:
+                self._retries += 1  # dropped it: open and try again
+                self._next("above")
+                return self._move(self._last[:3], hand, -1.0)
+            if held:
+                goal[:2] += hand[:2] - obj[:2]
+            if np.linalg.norm(obj[:2] - tgt[:2]) < 0.02 or self._t > 100:
+                self._next("lower")
+        if self.phase == "lower":
+            grip = 1.0
+            drop = self._release_z(tgt)
+            goal = np.array([tgt[0], tgt[1], drop + self._grip_dz])
+            goal[:2] += np.clip(hand[:2] - obj[:2], -0.05, 0.05)
+            err = abs(hand[2] - goal[2])
+            if err < 0.015 or self._stalled(err) or self._t > 60:
+                self._next("release")
+        if self.phase == "release":
+            goal = hand.copy()
+            if self._t > self.open_steps:
+                self._next("done")
+        if self.phase == "done":
+            goal = np.array([hand[0], hand[1], self._carry])
+        return self._move(goal, hand, grip)
+
+    def _move(self, goal: np.ndarray, hand: np.ndarray, grip: float) -> np.ndarray:
+        action = np.zeros(7, dtype=np.float32)
+        action[:3] = np.clip(self.gain * (goal - hand), -1.0, 1.0)
+        action[6] = grip
+        return action
+
+    def _aperture_action(self, state: np.ndarray) -> float:
+        """Gripper command holding the finger gap near ``aperture`` (robosuite integrates the command's sign)."""
+        if self.aperture is None:
+            return -1.0
+        gap = float(state[6] - state[7])
+        if gap < self.aperture - 0.004:
+            return -1.0
+        if gap > self.aperture + 0.004:
+            return 1.0
+        return 0.0
+
+    @property
+    def _carry(self) -> float:
+        if self.kind == "bowl" and self._obj_z0 is not None:
+            return self._obj_z0 + 0.15
+        return self.carry_z
+
+    def _release_z(self, tgt: np.ndarray) -> float:
+        """Object-centre height to open the gripper at, above the container."""
+        half = self._half_h if self._half_h is not None else 0.04
+        if self.kind == "bowl":  # the bowl's base ~3 cm above the plate
+            return float(tgt[2]) + 0.03
+        return float(tgt[2]) + 0.05 + half  # into the basket: bottom ~5 cm above its base
+
+
+def make_libero_expert(task: str, layout: Sequence[tuple[str, int]], **kwargs: float) -> LiberoPickPlaceExpert:
+    """The scripted expert for a ``libero_object`` or ``libero_spatial`` task, given its env's ``state_layout``.
+
+    Unknown or unsupported tasks are a ``ValueError``.
+    """
+    suite = _suite_of(task)
+    obj, target = _task_objects(suite, task)
+    kind = "bowl" if suite == "libero_spatial" else "object"
+    return LiberoPickPlaceExpert(layout, obj, target, kind=kind, **kwargs)
+
+
+def _layout_of(suite: str, task: str) -> tuple[tuple[str, int], ...]:
+    from probeflow_eval.envs import make_env
+
+    env = make_env(suite, task, seed=0)
+    try:
+        return tuple(env.unwrapped.state_layout)
+    finally:
+        env.close()
+
+
+def libero_base_expert(suite: str, task: str) -> LiberoPickPlaceExpert:
+    """The base expert ``BASE_EXPERTS`` builds for a LIBERO task (the env is built once to read its state layout)."""
+    if suite not in SUPPORTED_SUITES:
+        raise ValueError(f"LIBERO experts cover {', '.join(SUPPORTED_SUITES)}, got {suite!r}")
+    if task not in TASKS[suite]:
+        raise ValueError(f"unknown {suite} task {task!r}; expected one of: {', '.join(TASKS[suite])}")
+    return make_libero_expert(task, _layout_of(suite, task))

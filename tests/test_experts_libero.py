@@ -1,0 +1,62 @@
+"""The scripted LIBERO pick-and-place expert (probeflow_eval.experts.libero)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from probeflow_eval.envs.libero import TASKS
+from probeflow_eval.experts.libero import LiberoPickPlaceExpert, make_libero_expert
+
+
+def _run(env, expert, seed: int, reset_expert: bool = True) -> bool:
+    obs, _ = env.reset(seed=seed)
+    if reset_expert:
+        expert.reset(obs["state"], episode=seed)
+    while True:
+        action = expert.get_action(obs["state"])
+        assert action.shape == (7,) and action.dtype == np.float32 and np.all(np.abs(action) <= 1)
+        assert np.all(action[3:6] == 0)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return bool(info["is_success"])
+
+
+@pytest.mark.sim
+def test_expert_solves_two_libero_object_tasks():
+    pytest.importorskip("libero")
+    from probeflow_eval.envs import make_env
+    from probeflow_eval.experts import BASE_EXPERTS, make_expert
+
+    # a flat box next to a can, and a tall bottle: the two cases the gripper opening and hover height are for
+    task = TASKS["libero_object"][1]  # cream cheese
+    env = make_env("libero_object", task, seed=0)
+    try:
+        expert = make_libero_expert(task, env.state_layout)
+        assert (expert.obj, expert.target) == ("cream_cheese_1", "basket_1")
+        assert _run(env, expert, seed=0)
+    finally:
+        env.close()
+
+    # through the registry: a base expert used without reset() (it resets itself on the episode's jump)
+    task = TASKS["libero_object"][4]  # ketchup
+    assert "libero_object" in BASE_EXPERTS
+    expert = make_expert("scripted", "libero_object", task)
+    env = make_env("libero_object", task, seed=0)
+    try:
+        assert _run(env, expert, seed=0, reset_expert=False)
+    finally:
+        env.close()
+
+
+def test_bad_task_is_a_value_error():
+    with pytest.raises(ValueError, match="supports the tasks"):
+        make_libero_expert("pick_up_the_unicorn_and_place_it_in_the_basket", [])
+    with pytest.raises(ValueError, match="supports the tasks"):
+        make_libero_expert(TASKS["libero_goal"][0], [])
+
+
+def test_object_missing_from_layout_is_a_value_error():
+    layout = [("robot0_eef_pos", 3), ("robot0_eef_axis_angle", 3), ("robot0_gripper_qpos", 2), ("basket_1_pos", 3)]
+    with pytest.raises(ValueError, match="not in the state layout"):
+        LiberoPickPlaceExpert(layout, "milk_1", "basket_1")

@@ -120,6 +120,8 @@ def collect_command(
     style: str = typer.Option("via_point", "--style", help="expert style: scripted (one mode) or via_point (multimodal)"),
     seed: int = typer.Option(0, "--seed", help="collection seed (demo scenes never overlap evaluation scenes)"),
     max_steps: int = typer.Option(500, "--max-steps", help="step limit per demonstration"),
+    first_scene: int = typer.Option(0, "--first-scene", help="scene of the first demo; LIBERO: 10 holds out the "
+                                    "init states 0-9 that evaluation episodes 0-9 use"),
     out: Path = typer.Option(..., "--out", help="dataset directory to write"),
 ) -> None:
     """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json)."""
@@ -129,10 +131,10 @@ def collect_command(
         from probeflow_eval.collect import CollectConfig, collect
         from probeflow_eval.envs import resolve_tasks
 
-        config = CollectConfig(suite, tuple(resolve_tasks(suite, tasks)), episodes, style, seed, max_steps)
+        config = CollectConfig(suite, tuple(resolve_tasks(suite, tasks)), episodes, style, seed, max_steps, first_scene)
         command = " ".join(shlex.quote(str(a)) for a in (
             "probeflow-eval", "collect", "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--style", style,
-            "--seed", seed, "--max-steps", max_steps, "--out", out))
+            "--seed", seed, "--max-steps", max_steps, "--first-scene", first_scene, "--out", out))
         rates = collect(config, out, command=command)
     except (ValueError, FileNotFoundError) as err:
         raise _fail(err) from None
@@ -159,6 +161,27 @@ def report_markdown_command(
     typer.echo(f"wrote {path}")
 
 
+@report_app.command("experts")
+def report_experts_command(
+    data: list[Path] = typer.Argument(..., help="demonstration dataset directories written by `probeflow-eval collect`"),
+    out: Path | None = typer.Option(None, "--out", help="markdown file to write (default: print)"),
+) -> None:
+    """Expert success per task, and per mode for multimodal styles, from stored demonstrations."""
+    try:
+        from probeflow_eval.report import expert_table
+
+        table = expert_table(list(data))
+    except (ValueError, FileNotFoundError) as err:
+        raise _fail(err) from None
+    if out is None:
+        typer.echo(table)
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    command = "probeflow-eval report experts " + " ".join(map(str, data)) + f" --out {out}"
+    out.write_text(f"# Expert success\n\n{table}\n\nMade with `{command}`.\n")
+    typer.echo(f"wrote {out}")
+
+
 @app.command("export")
 def export_command(
     policy: str = typer.Option(..., "--policy", help="checkpoint directory or bundled name"),
@@ -178,7 +201,9 @@ def export_command(
 
 _SUITE = typer.Option("metaworld_mt50", "--suite", help="env suite")
 _TASKS = typer.Option(None, "--tasks", help="comma-separated tasks or groups, or 'all' (default: the policy's tasks)")
-_POLICY = typer.Option("metaworld_wall_multimodal", "--policy", help="a bundled policy name or a checkpoint directory")
+_POLICY = typer.Option(None, "--policy", help="a bundled policy name or a checkpoint directory (default: the suite's "
+                       "bundled policy: metaworld_mt50 metaworld_wall_multimodal, libero_object libero_object_scripted, "
+                       "libero_spatial libero_spatial_rim)")
 _EPISODES = typer.Option(10, "--episodes", help="episodes per task per seed")
 _SEEDS = typer.Option("0,1,2,3,4", "--seeds", help="comma-separated evaluation seeds")
 _MAX_STEPS = typer.Option(None, "--max-steps", help="env step limit per episode (default: the suite's; MetaWorld 500, LIBERO 220-520)")
@@ -192,7 +217,7 @@ _BACKEND = typer.Option("local", "--backend", help="local (worker processes) or 
 def run_command(
     suite: str = _SUITE,
     tasks: str | None = _TASKS,
-    policy: str = _POLICY,
+    policy: str | None = _POLICY,
     solver: list[str] = typer.Option(None, "--solver", help="solver spec, repeatable (default: the paper's set)"),
     episodes: int = _EPISODES,
     seeds: str = _SEEDS,
@@ -222,7 +247,7 @@ def sweep_command(
     base: str = typer.Option("probeflow", "--base", help="the ProbeFlow spec the values are set on"),
     suite: str = _SUITE,
     tasks: str | None = _TASKS,
-    policy: str = _POLICY,
+    policy: str | None = _POLICY,
     episodes: int = _EPISODES,
     seeds: str = _SEEDS,
     max_steps: int = _MAX_STEPS,
@@ -271,10 +296,16 @@ def _execute(suite, tasks, policy, solvers, episodes, seeds, max_steps, n_action
         from probeflow_eval.aggregate import markdown_table, per_task_table
         from probeflow_eval.envs import resolve_tasks
         from probeflow_eval.evaluate import RunConfig, evaluate
-        from probeflow_eval.policies import load_checkpoint
-
-        _, _, policy_config = load_checkpoint(policy)
         from probeflow_eval.envs import get_suite
+        from probeflow_eval.policies import default_policy, load_checkpoint
+
+        get_suite(suite)  # an unknown suite is named before anything else
+        policy = default_policy(suite) if policy is None else policy
+        _, _, policy_config = load_checkpoint(policy)
+        trained_on = (policy_config.dataset or {}).get("suite")
+        if trained_on is not None and trained_on != suite:
+            raise ValueError(f"policy {policy!r} was trained on suite {trained_on!r}, not {suite!r}; "
+                             f"pass --suite {trained_on} or another --policy")
 
         task_list = resolve_tasks(suite, tasks) if tasks else list(policy_config.tasks)
         max_steps = get_suite(suite).default_max_steps() if max_steps is None else max_steps

@@ -24,10 +24,15 @@ class CollectConfig:
     style: str = "via_point"
     seed: int = 0
     max_episode_steps: int = 500
+    #: scene index of the first demonstration. LIBERO has 50 fixed init states per task (init state = seed % 50)
+    #: and evaluation episode ``i`` uses init state ``i``: ``first_scene=10`` keeps demos off episodes 0-9.
+    first_scene: int = 0
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.first_scene < 0:
+            raise ValueError(f"first_scene must be >= 0, got {self.first_scene}")
         if self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
         if not self.tasks:
@@ -39,7 +44,7 @@ def env_seed(config: CollectConfig, episode: int, n_modes: int = 1) -> int:
     """Scene seed of a demonstration. A multimodal expert shows every scene once in each of its modes
     (episodes ``k * n_modes ... k * n_modes + n_modes - 1`` share scene ``k``), so the mode cannot be read off
     the scene: with one mode per scene a network can memorise scene -> mode and the data are unimodal again."""
-    return DEMO_SEED_BASE + config.seed * 10_000 + episode // n_modes
+    return DEMO_SEED_BASE + config.seed * 10_000 + config.first_scene + episode // n_modes
 
 
 def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], None] | None = None) -> TaskDemos:
@@ -117,6 +122,7 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
         "multimodality": {"style": config.style, "modes": style.n_modes, "doc": (style.__doc__ or "").strip()},
         "expert_success": rates,
         "seed": config.seed,
+        "first_scene": config.first_scene,
         "env_seed_base": DEMO_SEED_BASE,
         "max_episode_steps": config.max_episode_steps,
         "command": command,

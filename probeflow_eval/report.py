@@ -188,3 +188,25 @@ def _probe_dt_sweep(summaries: list[SolverSummary]) -> list[tuple[float, SolverS
         points.append((options.pop("probe_dt"), s))
         rest.add(tuple(sorted(options.items())))
     return sorted(points, key=lambda p: p[0]) if len(points) >= 2 and len(rest) == 1 else []
+
+
+def expert_table(data_dirs: list[Path]) -> str:
+    """Expert success per task (and per mode for multimodal styles) of demonstration datasets, as markdown."""
+    from probeflow_eval.data import load_dataset
+
+    lines = ["| dataset | style | task | scenes | " + "success | " + "per mode |", "|---|---|---|---:|---:|---|"]
+    for root in data_dirs:
+        data = load_dataset(root)
+        style = data.meta.get("expert_style", "?")
+        total_ok = total = 0
+        for task, demos in data.tasks.items():
+            ok, n = int(demos.success.sum()), len(demos.success)
+            total_ok, total = total_ok + ok, total + n
+            modes = sorted(set(demos.mode.tolist()))
+            per_mode = ", ".join(
+                f"mode {m}: {int(demos.success[demos.mode == m].sum())}/{int((demos.mode == m).sum())}" for m in modes
+            ) if len(modes) > 1 else "-"
+            scenes = len(set((demos.seed % 50).tolist())) if data.meta.get("suite", "").startswith("libero") else len(set(demos.seed.tolist()))
+            lines.append(f"| `{Path(root).name}` | `{style}` | {task} | {scenes} | {ok}/{n} ({100 * ok / n:.0f}%) | {per_mode} |")
+        lines.append(f"| `{Path(root).name}` | `{style}` | **all** | | **{total_ok}/{total} ({100 * total_ok / max(total, 1):.1f}%)** | |")
+    return "\n".join(lines)

@@ -115,3 +115,28 @@ def test_multimodal_experts_show_every_scene_in_every_mode():
     config = CollectConfig("metaworld_mt50", ("reach-wall-v3",), episodes=6, style="wall_detour")
     assert [env_seed(config, e, n_modes=2) for e in range(6)] == [100_000, 100_000, 100_001, 100_001, 100_002, 100_002]
     assert len({env_seed(config, e) for e in range(6)}) == 6  # one mode: every episode a new scene
+
+
+def test_first_scene_moves_demos_off_the_evaluation_scenes():
+    from probeflow_eval.collect import CollectConfig, env_seed
+
+    config = CollectConfig("libero_object", ("t",), episodes=4, style="scripted", first_scene=10)
+    assert [env_seed(config, e) % 50 for e in range(4)] == [10, 11, 12, 13]  # LIBERO: init state = seed % 50
+    with pytest.raises(ValueError, match="first_scene must be >= 0, got -1"):
+        CollectConfig("metaworld_mt50", ("reach-v3",), first_scene=-1)
+
+
+def test_expert_table_counts_success_per_task_and_mode(tmp_path):
+    from typer.testing import CliRunner
+
+    from probeflow_eval.cli import app
+
+    write_task_demos(tmp_path / "d", small_demos())
+    write_meta(tmp_path / "d", {"suite": "toy", "tasks": ["toy"], "state_dim": 2, "action_dim": 1, "expert_style": "two"})
+    res = CliRunner().invoke(app, ["report", "experts", str(tmp_path / "d"), "--out", str(tmp_path / "e.md")])
+    assert res.exit_code == 0, res.output
+    text = (tmp_path / "e.md").read_text()
+    assert "| `d` | `two` | toy | 2 | 1/2 (50%) | mode 0: 1/1, mode 1: 0/1 |" in text
+    assert "**1/2 (50.0%)**" in text and "probeflow-eval report experts" in text
+    res = CliRunner().invoke(app, ["report", "experts", str(tmp_path / "missing")])
+    assert res.exit_code == 2 and "no meta.json" in res.stderr

@@ -152,6 +152,22 @@ def test_a_task_the_policy_was_not_trained_on_is_refused_up_front(checkpoint, tm
     assert res.exit_code == 2 and "was not trained on push-v3" in res.stderr and not (tmp_path / "r").exists()
 
 
+def test_a_policy_from_another_suite_is_refused_up_front(checkpoint, tmp_path):
+    res = CliRunner().invoke(app, ["run", "--suite", "libero_object", "--policy", str(checkpoint), "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2, res.output
+    assert "trained on suite 'metaworld_mt50', not 'libero_object'" in res.stderr and not (tmp_path / "r").exists()
+
+
+def test_each_suite_runs_its_own_bundled_policy_by_default(tmp_path):
+    from probeflow_eval.policies import DEFAULT_POLICIES, bundled_policies, load_checkpoint
+
+    for suite, name in DEFAULT_POLICIES.items():  # every default is shipped and was trained on its suite
+        assert name in bundled_policies(), name
+        assert load_checkpoint(name)[2].dataset["suite"] == suite
+    res = CliRunner().invoke(app, ["run", "--suite", "libero_goal", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "no bundled policy for suite 'libero_goal'" in res.stderr
+
+
 def test_sweep_writes_a_normal_run_directory(checkpoint, tmp_path):
     res = CliRunner().invoke(app, ["sweep", "probe-dt", "--values", "0.3,0.7", "--policy", str(checkpoint),
                                    "--episodes", "1", "--seeds", "0", "--max-steps", "10", "--out", str(tmp_path / "s")])

@@ -36,8 +36,10 @@ The policy draws the initial noise ``x0 ~ N(0, I)`` on the CPU from a private ge
 from probeflow_eval.policies._protocol import Cond, FlowModel
 from probeflow_eval.policies._timing import clock, set_single_thread
 from probeflow_eval.policies.checkpoint import (
+    DEFAULT_POLICIES,
     PolicyConfig,
     bundled_policies,
+    default_policy,
     export_policy,
     load_checkpoint,
     load_policy,
@@ -82,7 +84,9 @@ __all__ = [
     "StateEncoder",
     "TrainConfig",
     "build_model",
+    "DEFAULT_POLICIES",
     "bundled_policies",
+    "default_policy",
     "export_policy",
     "clock",
     "count_params",

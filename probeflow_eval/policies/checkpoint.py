@@ -200,6 +200,23 @@ def bundled_policies() -> Registry[Path]:
     return registry
 
 
+#: The bundled policy ``probeflow-eval run --suite S`` uses when no ``--policy`` is given.
+DEFAULT_POLICIES: dict[str, str] = {
+    "metaworld_mt50": "metaworld_wall_multimodal",
+    "libero_object": "libero_object_scripted",
+    "libero_spatial": "libero_spatial_rim",
+}
+
+
+def default_policy(suite: str) -> str:
+    """The bundled policy a suite runs by default; ValueError when it has none."""
+    name = DEFAULT_POLICIES.get(suite)
+    if name is None:
+        raise ValueError(f"no bundled policy for suite {suite!r} (suites with one: {', '.join(DEFAULT_POLICIES)}); "
+                         "pass --policy with a checkpoint directory")
+    return name
+
+
 def resolve_checkpoint(path_or_name: str | Path) -> Path:
     """The checkpoint directory for a path or a bundled name; FileNotFoundError naming what is missing."""
     path = Path(path_or_name)

@@ -122,6 +122,7 @@ def collect_command(
     max_steps: int = typer.Option(500, "--max-steps", help="step limit per demonstration"),
     first_scene: int = typer.Option(0, "--first-scene", help="scene of the first demo; LIBERO: 10 holds out the "
                                     "init states 0-9 that evaluation episodes 0-9 use"),
+    workers: int = typer.Option(1, "--workers", help="tasks collected in parallel processes (the data do not depend on it)"),
     out: Path = typer.Option(..., "--out", help="dataset directory to write"),
 ) -> None:
     """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json)."""
@@ -135,7 +136,7 @@ def collect_command(
         command = " ".join(shlex.quote(str(a)) for a in (
             "probeflow-eval", "collect", "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--style", style,
             "--seed", seed, "--max-steps", max_steps, "--first-scene", first_scene, "--out", out))
-        rates = collect(config, out, command=command)
+        rates = collect(config, out, command=command, workers=workers)
     except (ValueError, FileNotFoundError) as err:
         raise _fail(err) from None
     Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))

@@ -86,28 +86,55 @@ def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], 
     )
 
 
-def collect(config: CollectConfig, out: str | Path, command: str = "", progress: bool = True) -> dict[str, float]:
-    """Collect every task into ``out``; returns the expert success rate per task."""
+def _collect_and_write(config: CollectConfig, task: str, out: Path) -> tuple[str, float, int]:
+    """One task, in a worker process: collect, write its .npz, return (task, expert success, episodes)."""
+    demos = collect_task(config, task)
+    write_task_demos(out, demos)
+    return task, float(demos.success.mean()), len(demos.success)
+
+
+def collect(config: CollectConfig, out: str | Path, command: str = "", progress: bool = True,
+            workers: int = 1) -> dict[str, float]:
+    """Collect every task into ``out``; returns the expert success rate per task.
+
+    ``workers > 1`` collects tasks in parallel processes (one task each at a time); every task's episodes and
+    scenes are the same as with one worker, so the dataset does not depend on it.
+    """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rates: dict[str, float] = {}
     started = time.time()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[sr]}"),
                   TimeRemainingColumn(), disable=not progress) as bar:
-        for task in config.tasks:
-            done = {"n": 0, "ok": 0}
-            handle = bar.add_task(task, total=config.episodes, sr="")
+        if workers == 1:
+            for task in config.tasks:
+                done = {"n": 0, "ok": 0}
+                handle = bar.add_task(task, total=config.episodes, sr="")
 
-            def tick(ok: bool, handle=handle, done=done) -> None:
-                done["n"] += 1
-                done["ok"] += ok
-                bar.update(handle, advance=1, sr=f"expert success {done['ok']}/{done['n']}")
+                def tick(ok: bool, handle=handle, done=done) -> None:
+                    done["n"] += 1
+                    done["ok"] += ok
+                    bar.update(handle, advance=1, sr=f"expert success {done['ok']}/{done['n']}")
 
-            demos = collect_task(config, task, tick)
-            write_task_demos(out, demos)
-            rates[task] = float(demos.success.mean())
+                demos = collect_task(config, task, tick)
+                write_task_demos(out, demos)
+                rates[task] = float(demos.success.mean())
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            handle = bar.add_task(f"{len(config.tasks)} tasks, {workers} workers", total=len(config.tasks), sr="")
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = [pool.submit(_collect_and_write, config, task, out) for task in config.tasks]
+                for future in as_completed(futures):
+                    task, rate, n = future.result()
+                    rates[task] = rate
+                    bar.update(handle, advance=1, sr=f"{task}: expert success {round(rate * n)}/{n}")
+            rates = {task: rates[task] for task in config.tasks}
     first = next(iter(rates))
     state_dim = int(np.load(out / f"{first}.npz")["state"].shape[1])
     action_dim = int(np.load(out / f"{first}.npz")["action"].shape[1])
@@ -127,5 +154,6 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
         "max_episode_steps": config.max_episode_steps,
         "command": command,
         "seconds": round(time.time() - started, 1),
+        "workers": workers,
     })
     return rates

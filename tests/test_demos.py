@@ -140,3 +140,21 @@ def test_expert_table_counts_success_per_task_and_mode(tmp_path):
     assert "**1/2 (50.0%)**" in text and "probeflow-eval report experts" in text
     res = CliRunner().invoke(app, ["report", "experts", str(tmp_path / "missing")])
     assert res.exit_code == 2 and "no meta.json" in res.stderr
+
+
+@pytest.mark.sim
+def test_parallel_collection_gives_the_same_dataset(tmp_path):
+    pytest.importorskip("metaworld")
+    from probeflow_eval.collect import CollectConfig, collect
+
+    config = CollectConfig("metaworld_mt50", ("reach-v3", "push-v3"), episodes=2, style="scripted", max_episode_steps=60)
+    one = collect(config, tmp_path / "one", progress=False)
+    two = collect(config, tmp_path / "two", progress=False, workers=2)
+    assert one == two and list(one) == ["reach-v3", "push-v3"]
+    a, b = load_dataset(tmp_path / "one"), load_dataset(tmp_path / "two")
+    for task in config.tasks:
+        assert np.array_equal(a.tasks[task].state, b.tasks[task].state)
+        assert np.array_equal(a.tasks[task].action, b.tasks[task].action)
+    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
+        collect(config, tmp_path / "zero", workers=0)
+    assert not (tmp_path / "zero").exists()

@@ -60,3 +60,58 @@ def test_object_missing_from_layout_is_a_value_error():
     layout = [("robot0_eef_pos", 3), ("robot0_eef_axis_angle", 3), ("robot0_gripper_qpos", 2), ("basket_1_pos", 3)]
     with pytest.raises(ValueError, match="not in the state layout"):
         LiberoPickPlaceExpert(layout, "milk_1", "basket_1")
+
+
+@pytest.mark.sim
+def test_bowl_rim_modes_succeed_and_their_average_grips_air():
+    """LIBERO's multimodality: either end of the rim works, the mean of the two experts grips the bowl's centre."""
+    pytest.importorskip("libero")
+    from probeflow_eval.envs import make_env
+    from probeflow_eval.experts import make_expert
+
+    task = TASKS["libero_spatial"][0]
+    env = make_env("libero_spatial", task, seed=0)
+
+    def rollout(experts, first_episode=0):
+        obs, _ = env.reset(seed=12)
+        for i, expert in enumerate(experts):
+            expert.reset(obs["state"], episode=first_episode + i)
+        bowl = env.unwrapped.state_layout
+        lifted = False
+        while True:
+            action = np.mean([e.get_action(obs["state"]) for e in experts], axis=0)
+            obs, _, terminated, truncated, info = env.step(action)
+            lifted = lifted or experts[0].base.phase == "carry" and obs["state"][_slice(bowl, experts[0].base.obj)][2] > 0.05
+            if terminated or truncated:
+                return bool(info["is_success"]), lifted
+
+    try:
+        plus, minus = (make_expert("bowl_rim", "libero_spatial", task) for _ in range(2))
+        assert rollout([plus]) == (True, True)
+        assert rollout([minus], first_episode=1) == (True, True)
+        assert (plus.mode, minus.mode, plus.base.rim_side, minus.base.rim_side) == (0, 1, 1, -1)
+        averaged = [make_expert("bowl_rim", "libero_spatial", task) for _ in range(2)]
+        assert rollout(averaged) == (False, False)  # the bowl never leaves the table
+    finally:
+        env.close()
+
+
+def _slice(layout, obj):
+    i = 0
+    for name, width in layout:
+        if name == f"{obj}_pos":
+            return slice(i, i + width)
+        i += width
+    raise KeyError(obj)
+
+
+def test_bowl_rim_needs_a_bowl_expert_and_a_valid_side():
+    from probeflow_eval.experts import EXPERT_STYLES
+
+    layout = [("robot0_eef_pos", 3), ("robot0_eef_axis_angle", 3), ("robot0_gripper_qpos", 2), ("basket_1_pos", 3),
+              ("ketchup_1_pos", 3)]
+    can = LiberoPickPlaceExpert(layout, "ketchup_1", "basket_1", kind="object")
+    with pytest.raises(ValueError, match="needs a bowl-picking LIBERO expert"):
+        EXPERT_STYLES.get("bowl_rim")(can, "ketchup")
+    with pytest.raises(ValueError, match="rim_side must be -1 or \+1"):
+        LiberoPickPlaceExpert(layout, "ketchup_1", "basket_1", kind="bowl", rim_side=0)

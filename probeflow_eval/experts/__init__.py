@@ -8,6 +8,9 @@ is a bad action. The multimodal styles are built so that it is:
 - ``wall_detour`` (the benchmark's): go around MetaWorld's wall past its left or its right end, below its top.
   Both routes succeed; their average runs into the wall (measured: the per-step mean of the two experts'
   actions fails every episode).
+- ``bowl_rim`` (LIBERO's, ``libero_spatial``): grip the black bowl's rim on its +y or its -y side. Both
+  grasps succeed; their average is a grasp at the bowl's centre, where the fingers close on nothing but air
+  (measured: replaying the per-step mean of the two experts' actions fails every episode).
 - ``via_point``: detour through a via-point left or right of the direct path, then the scripted expert. In
   free space the average path still works, so this one separates solvers only weakly (measured; kept as a
   milder multimodal setting).
@@ -191,6 +194,32 @@ class WallDetourExpert:
         if puck[2] > 0.04:
             self.phase = "route"
         return np.array([hand[0], hand[1], self.height + 0.01]), 1.0
+
+
+@EXPERT_STYLES.register("bowl_rim")
+class BowlRimExpert:
+    """Pick LIBERO's bowl by its rim on the +y (mode 0) or the -y (mode 1) side, then place it as the base expert.
+
+    The fingers close along world y, so they straddle the bowl's wall only where it runs along x: at the two
+    y-ends of the rim. A policy that averages the modes grips at the centre of the bowl, ~4.7 cm from either
+    wall, and lifts nothing. For ``libero_spatial`` (the base expert must be a bowl-picking
+    :class:`~probeflow_eval.experts.libero.LiberoPickPlaceExpert`).
+    """
+
+    n_modes = 2
+
+    def __init__(self, base: BaseExpert, task: str) -> None:
+        if getattr(base, "kind", None) != "bowl":
+            raise ValueError(f"expert style 'bowl_rim' needs a bowl-picking LIBERO expert (libero_spatial), not one for {task!r}")
+        self.base, self.task, self.mode = base, task, 0
+
+    def reset(self, state: np.ndarray, episode: int) -> None:
+        self.mode = episode % self.n_modes
+        self.base.rim_side = 1 if self.mode == 0 else -1
+        self.base.reset(state, episode)
+
+    def get_action(self, state: np.ndarray) -> np.ndarray:
+        return np.asarray(self.base.get_action(state), dtype=np.float32)
 
 
 def list_styles() -> list[str]:

@@ -15,11 +15,15 @@ controller lags ~1 cm under the load, so the carry phases use looser tolerances.
 >>> obs, _ = env.reset(); expert.reset(obs["state"], episode=0)
 >>> action = expert.get_action(obs["state"])
 
+Bowls are gripped by the rim, at its +y end by default (``rim_side``): the fingers close along world y, so they
+straddle the bowl's wall only at its two y-ends. The ``bowl_rim`` expert style uses both ends as two modes.
+
 Measured (``terminate_on_success=True``, suite step budgets, 2-core CPU): ``libero_object`` 50/50 over its 10
-tasks x init states 0-4 (every task 5/5), and 150/150 over init states 5-19 (success comes after ~105-130 steps, ~2 s per episode); ``libero_spatial``
-39/50 over init states 0-4: 5/5 on tasks 0, 1, 2, 3, 5, 7, 8; 3/5 on task 9 (bowl on the wooden cabinet); 1/5 on
-task 6 (next to the cookie box: the hand is blocked on its way over the bowl); 0/5 on task 4 (bowl in the top
-drawer: it would have to come out of the drawer first; the lift catches on the cabinet).
+tasks x init states 0-4 (every task 5/5), and 150/150 over init states 5-19 (success comes after ~105-130 steps,
+~2 s per episode). ``libero_spatial``, init states 10-14: the +y rim 45/50 (5/5 on every task but task 4), the
+-y rim 39/50 (5/5 on tasks 0-3, 5, 7, 8; 4/5 on task 9, bowl on the wooden cabinet; 0/5 on task 6, next to the
+cookie box, where the hand is blocked on that side). Task 4 (bowl in the top drawer of the cabinet) fails on
+both: the bowl would have to come out of the drawer sideways first; lifting it catches on the cabinet.
 
 ``expert.reset`` is optional: a jump of the hand or the target between two calls (a new episode) resets the
 state machine too, so the expert also works as a plain ``BaseExpert`` (``get_action`` only).
@@ -118,10 +122,15 @@ class LiberoPickPlaceExpert:
         aperture_margin: float = 0.016,
         max_retries: int = 2,
         bowl_rim: float = 0.047,
+        rim_side: int = 1,
     ) -> None:
         if kind not in ("object", "bowl"):
             raise ValueError(f"kind must be 'object' or 'bowl', got {kind!r}")
+        if rim_side not in (-1, 1):
+            raise ValueError(f"rim_side must be -1 or +1 (the side of the bowl, along world y), got {rim_side!r}")
         self.bowl_rim = bowl_rim
+        #: which y-end of the bowl's rim the fingers straddle (bowls only)
+        self.rim_side = rim_side
         offsets, i = {}, 0
         for name, width in layout:
             offsets[name] = slice(i, i + width)
@@ -153,12 +162,9 @@ class LiberoPickPlaceExpert:
         self._retries = 0
         self._obj_z0 = None if state is None else float(state[self._obj][2])
         self._dx = 0.0  # grasp point offset along x, away from the nearest neighbour
-        self._dy = 0.0  # bowls: the rim, on the side (along the fingers' closing axis y) away from the neighbour
+        self._dy = 0.0  # bowls: the rim, at one end along the fingers' closing axis y
         if state is not None and self.kind == "bowl":
-            obj = state[self._obj]
-            others = [state[o] for o in self._others] or [obj + np.array([0.0, -1.0, 0.0])]
-            near = min(others, key=lambda p: float(np.linalg.norm(p[:2] - obj[:2])))
-            self._dy = self.bowl_rim * (1.0 if obj[1] >= near[1] else -1.0)
+            self._dy = self.bowl_rim * self.rim_side
         if state is not None and self.slack_x > 0 and self._others:
             obj = state[self._obj]
             near = min((state[o] for o in self._others), key=lambda p: float(np.linalg.norm(p[:2] - obj[:2])))

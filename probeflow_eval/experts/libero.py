@@ -43,7 +43,7 @@ SUPPORTED_SUITES = ("libero_object", "libero_spatial")
 
 #: Width (m) of each libero_object object across the fingers (world y, the closing direction of the fingers with
 #: the hand's home orientation), from the collision geometry in its init states. Before the descent the fingers
-#: close to this plus ``aperture_margin``, so they do not land on a neighbouring object.
+#: close to this plus ``aperture_margin`` (when it is given), so they do not land on a neighbouring object.
 OBJECT_WIDTH = {
     "alphabet_soup": 0.063,
     "cream_cheese": 0.043,
@@ -119,7 +119,7 @@ class LiberoPickPlaceExpert:
         close_steps: int = 12,
         open_steps: int = 8,
         stall_steps: int = 6,
-        aperture_margin: float = 0.016,
+        aperture_margin: float | None = None,
         max_retries: int = 2,
         bowl_rim: float = 0.047,
         rim_side: int = 1,
@@ -144,7 +144,10 @@ class LiberoPickPlaceExpert:
         self.gain, self.hover, self.carry_z = gain, hover, carry_z
         self.close_steps, self.open_steps, self.stall_steps = close_steps, open_steps, stall_steps
         width = OBJECT_WIDTH.get(re.sub(r"_\d+$", "", obj))
-        self.aperture = None if width is None else width + aperture_margin
+        # off by default: holding a gap takes 0 (hold) commands between +-1 that robosuite integrates by sign, and a
+        # cloned policy's small errors around 0 then close the fingers before the grasp (measured: the policy
+        # trained on such demos failed every episode). Measured not needed: 50/50 without it, init states 10-14.
+        self.aperture = None if width is None or aperture_margin is None else width + aperture_margin
         self.max_retries = max_retries
         self.slack_x = GRASP_SLACK_X.get(re.sub(r"_\d+$", "", obj), 0.0)
         self._others = [

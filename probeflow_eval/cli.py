@@ -43,6 +43,9 @@ def train_command(
     data: Path = typer.Option(..., "--data", help="demonstration dataset directory (from `probeflow-eval collect`)"),
     out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
     tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks to train on (default: all)"),
+    state_keys: str | None = typer.Option(None, "--state-keys", help="comma-separated regexes over the state's slice "
+                                          "names (meta.json state_layout) to train on, e.g. 'robot0_eef_pos,robot0_gripper_qpos,.*_pos' "
+                                          "(default: the whole state)"),
     steps: int | None = typer.Option(None, "--steps", help="optimiser iterations"),
     seed: int | None = typer.Option(None, "--seed", help="seed for weights, batches and noise"),
     horizon: int | None = typer.Option(None, "--horizon", help="action chunk length H"),
@@ -82,7 +85,9 @@ def train_command(
         task_list = None if tasks is None else tuple(t.strip() for t in tasks.split(","))
         if task_list is not None and not all(task_list):
             raise ValueError(f"--tasks must be comma-separated task names, got {tasks!r}")
-        config = TrainConfig(tasks=task_list, progress=progress, **{k: v for k, v in options.items() if v is not None})
+        keys = None if state_keys is None else tuple(k.strip() for k in state_keys.split(","))
+        config = TrainConfig(tasks=task_list, state_keys=keys, progress=progress,
+                             **{k: v for k, v in options.items() if v is not None})
         path = train_policy(data, out, config, overwrite=overwrite)
     except (ValueError, FileNotFoundError) as err:
         typer.echo(f"error: {' '.join(str(err).split())}", err=True)

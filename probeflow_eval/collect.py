@@ -47,11 +47,18 @@ def env_seed(config: CollectConfig, episode: int, n_modes: int = 1) -> int:
     return DEMO_SEED_BASE + config.seed * 10_000 + config.first_scene + episode // n_modes
 
 
+def state_layout(env) -> list[tuple[str, int]] | None:
+    """``(name, width)`` of every slice of ``obs["state"]`` when the env says (LIBERO, robosuite), else None."""
+    layout = getattr(env.unwrapped, "state_layout", None)
+    return None if layout is None else [(str(name), int(width)) for name, width in layout]
+
+
 def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], None] | None = None) -> TaskDemos:
     from probeflow_eval.envs import make_env
 
     env = make_env(config.suite, task, max_episode_steps=config.max_episode_steps)
     expert = make_expert(config.style, config.suite, task)
+    layout = state_layout(env)
     states, actions, ends, success, modes, seeds = [], [], [], [], [], []
     try:
         for episode in range(config.episodes):
@@ -83,14 +90,15 @@ def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], 
         success=np.asarray(success, dtype=bool),
         mode=np.asarray(modes, dtype=np.int64),
         seed=np.asarray(seeds, dtype=np.int64),
+        state_layout=layout,
     )
 
 
-def _collect_and_write(config: CollectConfig, task: str, out: Path) -> tuple[str, float, int]:
-    """One task, in a worker process: collect, write its .npz, return (task, expert success, episodes)."""
+def _collect_and_write(config: CollectConfig, task: str, out: Path) -> tuple[str, float, int, list | None]:
+    """One task, in a worker process: collect, write its .npz, return (task, expert success, episodes, layout)."""
     demos = collect_task(config, task)
     write_task_demos(out, demos)
-    return task, float(demos.success.mean()), len(demos.success)
+    return task, float(demos.success.mean()), len(demos.success), demos.state_layout
 
 
 def collect(config: CollectConfig, out: str | Path, command: str = "", progress: bool = True,
@@ -107,6 +115,7 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rates: dict[str, float] = {}
+    layouts: dict[str, list | None] = {}
     started = time.time()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[sr]}"),
                   TimeRemainingColumn(), disable=not progress) as bar:
@@ -123,6 +132,7 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
                 demos = collect_task(config, task, tick)
                 write_task_demos(out, demos)
                 rates[task] = float(demos.success.mean())
+                layouts[task] = demos.state_layout
         else:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -131,8 +141,8 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                 futures = [pool.submit(_collect_and_write, config, task, out) for task in config.tasks]
                 for future in as_completed(futures):
-                    task, rate, n = future.result()
-                    rates[task] = rate
+                    task, rate, n, layout = future.result()
+                    rates[task], layouts[task] = rate, layout
                     bar.update(handle, advance=1, sr=f"{task}: expert success {round(rate * n)}/{n}")
             rates = {task: rates[task] for task in config.tasks}
     first = next(iter(rates))
@@ -148,6 +158,8 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
         "expert_style": config.style,
         "multimodality": {"style": config.style, "modes": style.n_modes, "doc": (style.__doc__ or "").strip()},
         "expert_success": rates,
+        # names of the state's slices per task (envs that expose them): lets training pick state keys
+        **({"state_layout": layouts} if all(v is not None for v in layouts.values()) else {}),
         "seed": config.seed,
         "first_scene": config.first_scene,
         "env_seed_base": DEMO_SEED_BASE,

@@ -195,8 +195,11 @@ def expert_table(data_dirs: list[Path]) -> str:
     from probeflow_eval.data import load_dataset
 
     lines = ["| dataset | style | task | scenes | " + "success | " + "per mode |", "|---|---|---|---:|---:|---|"]
+    made = []
     for root in data_dirs:
         data = load_dataset(root)
+        if data.meta.get("command"):
+            made.append(f"- `{Path(root).name}`: `{data.meta['command']}` ({data.meta.get('seconds', '?')} s)")
         style = data.meta.get("expert_style", "?")
         total_ok = total = 0
         for task, demos in data.tasks.items():
@@ -209,4 +212,6 @@ def expert_table(data_dirs: list[Path]) -> str:
             scenes = len(set((demos.seed % 50).tolist())) if data.meta.get("suite", "").startswith("libero") else len(set(demos.seed.tolist()))
             lines.append(f"| `{Path(root).name}` | `{style}` | {task} | {scenes} | {ok}/{n} ({100 * ok / n:.0f}%) | {per_mode} |")
         lines.append(f"| `{Path(root).name}` | `{style}` | **all** | | **{total_ok}/{total} ({100 * total_ok / max(total, 1):.1f}%)** | |")
+    if made:
+        lines += ["", "Collected with:", "", *made]
     return "\n".join(lines)

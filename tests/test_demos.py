@@ -158,3 +158,16 @@ def test_parallel_collection_gives_the_same_dataset(tmp_path):
     with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
         collect(config, tmp_path / "zero", workers=0)
     assert not (tmp_path / "zero").exists()
+
+
+@pytest.mark.sim
+def test_collection_records_the_state_layout_where_the_env_names_it(tmp_path):
+    pytest.importorskip("libero")
+    from probeflow_eval.collect import CollectConfig, collect
+    from probeflow_eval.envs.libero import TASKS
+
+    task = TASKS["libero_object"][0]
+    collect(CollectConfig("libero_object", (task,), episodes=1, style="scripted", max_episode_steps=3), tmp_path, progress=False)
+    meta = load_dataset(tmp_path).meta
+    layout = meta["state_layout"][task]
+    assert layout[0] == ["robot0_eef_pos", 3] and sum(w for _, w in layout) == meta["state_dim"]

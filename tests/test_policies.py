@@ -340,6 +340,8 @@ def test_tasks_map_to_task_index_and_unknown_tasks_are_refused(checkpoint):
         (dict(t_sampling="normal"), "t_sampling must be one of uniform, beta, logit_normal"),
         (dict(tasks=()), "tasks must be None \\(all\\) or a non-empty list"),
         (dict(tasks=("a", "a")), "tasks must not repeat"),
+        (dict(state_keys=()), "state_keys must be None \\(the whole state\\) or a non-empty list of regexes"),
+        (dict(state_keys=("pos[",)), "state_keys: 'pos\\[' is not a regular expression"),
         (dict(use_task_id="yes"), "use_task_id must be a bool"),
         (dict(device="gpu0"), "device must be a torch device string"),
         (dict(arch="dit", width=129), "dit: width must be divisible by width // 64 = 2 attention heads, got 129"),
@@ -519,3 +521,39 @@ def test_cli_train_bad_input_exits_2_with_one_line(dataset, tmp_path, extra, mes
 def test_cli_train_missing_dataset_exits_2(tmp_path):
     result = CliRunner().invoke(app, ["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2 and "no meta.json" in result.stderr
+
+
+def test_state_keys_train_on_named_columns_and_the_policy_picks_them(dataset, tmp_path):
+    """A policy trained on some state slices reads those columns of the env's full state, wherever they sit."""
+    import json as _json
+
+    root = tmp_path / "named"
+    shutil.copytree(dataset, root)
+    meta = _json.loads((root / "meta.json").read_text())
+    layout = [["noise_pos", 1], ["junk_quat", 1], ["goal_pos", 1]]  # STATE_DIM columns, named
+    meta["state_layout"] = {task: layout for task in TASKS}
+    (root / "meta.json").write_text(_json.dumps(meta))
+    path = train_policy(root, tmp_path / "ckpt", tiny(state_keys=(".*_pos",)))
+    model, normalizer, config = load_checkpoint(path)
+    assert config.state_index == (0, 2) and model.state_dim == 2 and normalizer.state_dim == 2
+    assert config.train["state_keys"] == [".*_pos"]
+    policy = load_policy(path, solver="euler:n=2")
+    policy.warmup()  # the model's own example obs is put back into the env's column order
+    full = np.array([0.3, 123.0, 2.0], np.float32)
+    policy.reset(seed=0, task=TASKS[0])
+    a = policy.act({"state": full})
+    policy.reset(seed=0, task=TASKS[0])
+    b = policy.act({"state": full * [1.0, -50.0, 1.0]})  # the unselected column does not matter
+    assert np.array_equal(a, b)
+    policy.reset(seed=0, task=TASKS[0])  # (an empty queue: the next act predicts)
+    with pytest.raises(ValueError, match="obs\\['state'\\] has 2 dims; the policy reads column 2"):
+        policy.act({"state": full[:2]})
+    # the same keys picking different columns per task, a key matching nothing, or no layout: refused
+    meta["state_layout"][TASKS[1]] = [["junk_quat", 1], ["noise_pos", 1], ["goal_pos", 1]]
+    (root / "meta.json").write_text(_json.dumps(meta))
+    with pytest.raises(ValueError, match="pick different state columns in different tasks"):
+        train_policy(root, tmp_path / "c2", tiny(state_keys=(".*_pos",)))
+    with pytest.raises(ValueError, match="match no state slice; the names are: goal_pos, junk_quat, noise_pos"):
+        train_policy(root, tmp_path / "c3", tiny(state_keys=("eef",)))
+    with pytest.raises(ValueError, match="has no state_layout"):
+        train_policy(dataset, tmp_path / "c4", tiny(state_keys=(".*_pos",)))

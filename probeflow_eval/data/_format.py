@@ -22,6 +22,8 @@ class TaskDemos:
     success: np.ndarray  # bool [E]
     mode: np.ndarray  # int64 [E]
     seed: np.ndarray  # int64 [E]
+    #: ``(name, width)`` per slice of ``state`` when the env names them; kept in meta.json, not in the .npz
+    state_layout: list[tuple[str, int]] | None = None
 
     @property
     def episode_starts(self) -> np.ndarray:

@@ -33,6 +33,8 @@ class PolicyConfig:
     model: ModelConfig
     tasks: tuple[str, ...] = ()  #: task_index order; () = task-agnostic
     n_action_steps: int = 8
+    #: columns of the env's ``obs["state"]`` the model reads (``TrainConfig.state_keys``); None: all of it
+    state_index: tuple[int, ...] | None = None
     train: dict[str, Any] | None = None  #: the TrainConfig, as a dict
     dataset: dict[str, Any] | None = None  #: summary of the dataset's meta.json
     training: dict[str, Any] | None = None  #: losses, time, example counts
@@ -46,6 +48,7 @@ class PolicyConfig:
             "action_dim": head.action_dim,
             "horizon": head.horizon,
             "n_action_steps": self.n_action_steps,
+            "state_index": None if self.state_index is None else list(self.state_index),
             "tasks": list(self.tasks),
             "model": self.model.to_dict(),
             "train": self.train,
@@ -66,6 +69,7 @@ class PolicyConfig:
             model=model,
             tasks=tuple(data.get("tasks") or ()),
             n_action_steps=int(data["n_action_steps"]),
+            state_index=None if data.get("state_index") is None else tuple(int(i) for i in data["state_index"]),
             train=data.get("train"),
             dataset=data.get("dataset"),
             training=data.get("training"),
@@ -169,6 +173,7 @@ def load_policy(
         normalizer=normalizer,
         n_action_steps=config.n_action_steps if n_action_steps is None else n_action_steps,
         tasks=config.tasks,
+        state_index=config.state_index,
         device=device,
     )
 

@@ -43,6 +43,7 @@ class FlowPolicy:
     ``normalizer`` (optional) standardises ``obs["state"]`` before ``encode`` and maps the solved chunk from
     [-1, 1] back to action units; without one the model speaks raw units. ``tasks`` names the tasks the
     policy knows, in ``task_index`` order; ``()`` means task-agnostic (any task accepted, no index sent).
+    ``state_index`` (optional) picks the columns of ``obs["state"]`` the model reads, before normalising.
     """
 
     def __init__(
@@ -53,6 +54,7 @@ class FlowPolicy:
         normalizer: Normalizer | None = None,
         n_action_steps: int | None = None,
         tasks: Sequence[str] = (),
+        state_index: Sequence[int] | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         if not isinstance(model, FlowModel):
@@ -73,6 +75,11 @@ class FlowPolicy:
         self.tasks = tuple(tasks)
         if len(set(self.tasks)) != len(self.tasks) or not all(isinstance(t, str) and t for t in self.tasks):
             raise ValueError(f"tasks must be distinct non-empty strings, got {list(self.tasks)}")
+        if state_index is not None and (
+            not len(state_index) or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in state_index)
+        ):
+            raise ValueError(f"state_index must be None or a non-empty list of column indices >= 0, got {state_index!r}")
+        self.state_index = None if state_index is None else tuple(state_index)
         if isinstance(model, nn.Module):
             if device is not None:
                 model.to(device)
@@ -159,7 +166,11 @@ class FlowPolicy:
             example = getattr(self.model, "example_obs", None)
             if example is None:
                 raise ValueError("this model has no example_obs(); pass warmup(obs=...) with one observation")
-            obs = example(1)
+            obs = dict(example(1))
+            if self.state_index is not None:  # the model's example is already the selected columns
+                state = torch.zeros(obs["state"].shape[0], max(self.state_index) + 1, device=obs["state"].device)
+                state[:, list(self.state_index)] = obs["state"]
+                obs["state"] = state
         generator = torch.Generator().manual_seed(0)
         for _ in range(n):
             self._predict(obs, self._solver, generator)
@@ -201,6 +212,10 @@ class FlowPolicy:
         unbatched = state.ndim == 1
         if unbatched:
             state = state[None]
+        if self.state_index is not None:
+            if state.shape[1] <= max(self.state_index):
+                raise ValueError(f"obs['state'] has {state.shape[1]} dims; the policy reads column {max(self.state_index)}")
+            state = state[:, list(self.state_index)]
         if self.normalizer is not None:
             if state.shape[1] != self.normalizer.state_dim:
                 raise ValueError(f"obs['state'] has {state.shape[1]} dims, the policy expects {self.normalizer.state_dim}")

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import logging
 import math
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,9 @@ class TrainConfig:
     """One training run. Validated on construction; stored in the checkpoint's config.json."""
 
     tasks: tuple[str, ...] | None = None  #: None: every task in the dataset
+    #: regexes over the dataset's state-slice names (``meta.json`` ``state_layout``); a slice is kept when one
+    #: matches its whole name, e.g. ``("robot0_eef_pos", "robot0_gripper_qpos", ".*_pos")``. None: the whole state
+    state_keys: tuple[str, ...] | None = None
     use_task_id: bool = True  #: a learned task embedding (multi-task); ignored for one task
     horizon: int = 16
     n_action_steps: int = 8
@@ -62,6 +66,16 @@ class TrainConfig:
             if len(set(tasks)) != len(tasks):
                 raise ValueError(f"tasks must not repeat, got {list(tasks)}")
             object.__setattr__(self, "tasks", tasks)
+        if self.state_keys is not None:
+            keys = tuple(self.state_keys) if isinstance(self.state_keys, (list, tuple)) else None
+            if not keys or not all(isinstance(k, str) and k.strip() for k in keys):
+                raise ValueError(f"state_keys must be None (the whole state) or a non-empty list of regexes, got {self.state_keys!r}")
+            for key in keys:
+                try:
+                    re.compile(key)
+                except re.error as err:
+                    raise ValueError(f"state_keys: {key!r} is not a regular expression ({err})") from None
+            object.__setattr__(self, "state_keys", keys)
         for name in ("use_task_id", "progress"):
             _require(isinstance(getattr(self, name), bool), f"{name} must be a bool", getattr(self, name))
         for name in ("horizon", "n_action_steps", "width", "blocks", "steps", "batch_size"):
@@ -83,6 +97,7 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
         data["tasks"] = list(self.tasks) if self.tasks is not None else None
+        data["state_keys"] = list(self.state_keys) if self.state_keys is not None else None
         return data
 
     def model_config(self, state_dim: int, action_dim: int, n_tasks: int) -> ModelConfig:
@@ -127,6 +142,32 @@ class Examples:
     def to(self, device: torch.device) -> Examples:
         tensors = {f: getattr(self, f).to(device) for f in ("states", "actions", "last", "task_index")}
         return Examples(**tensors, episodes=self.episodes)
+
+
+def select_state(dataset: DemoDataset, tasks: tuple[str, ...], keys: tuple[str, ...] | None) -> tuple[int, ...] | None:
+    """State columns whose slice name fully matches one of ``keys``; the same columns for every task, or a ValueError."""
+    if keys is None:
+        return None
+    layouts = dataset.meta.get("state_layout")
+    if not layouts:
+        raise ValueError(f"state_keys needs the state's slice names, and {dataset.root}/meta.json has no state_layout "
+                         "(collect with an env that names them: LIBERO, robosuite)")
+    chosen: dict[tuple[int, ...], list[str]] = {}
+    for task in tasks:
+        index, i = [], 0
+        for name, width in layouts[task]:
+            if any(re.fullmatch(k, name) for k in keys):
+                index += range(i, i + width)
+            i += width
+        chosen.setdefault(tuple(index), []).append(task)
+    if len(chosen) > 1:
+        raise ValueError(f"state_keys {list(keys)} pick different state columns in different tasks "
+                         f"({'; '.join(f'{len(v)} task(s) e.g. {v[0]}: {len(k)} columns' for k, v in chosen.items())})")
+    index = next(iter(chosen))
+    if not index:
+        names = sorted({n for t in tasks for n, _ in layouts[t]})
+        raise ValueError(f"state_keys {list(keys)} match no state slice; the names are: {', '.join(names)}")
+    return index
 
 
 def select_tasks(dataset: DemoDataset, tasks: tuple[str, ...] | None) -> tuple[str, ...]:
@@ -215,7 +256,10 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
     check_device(config.device)
     dataset = load_dataset(dataset_dir)
     tasks = select_tasks(dataset, config.tasks)
+    state_index = select_state(dataset, tasks, config.state_keys)
     states, actions, last, index, episodes = collect_examples(dataset, tasks)
+    if state_index is not None:
+        states = states[:, list(state_index)]
     normalizer = Normalizer.fit(torch.from_numpy(states), torch.from_numpy(actions))
     device = torch.device(config.device)
     data = Examples(
@@ -226,7 +270,7 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
         episodes=episodes,
     ).to(device)
     n_tasks = len(tasks) if config.use_task_id and len(tasks) > 1 else 0
-    model_config = config.model_config(dataset.state_dim, dataset.action_dim, n_tasks)
+    model_config = config.model_config(states.shape[1], dataset.action_dim, n_tasks)
     with torch.random.fork_rng(devices=[]):  # weights from the seed, without touching the caller's RNG
         torch.manual_seed(config.seed)
         model = build_model(model_config)
@@ -254,6 +298,7 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
         model=model_config,
         tasks=tasks,
         n_action_steps=config.n_action_steps,
+        state_index=state_index,
         train=config.to_dict(),
         dataset=_dataset_summary(dataset, tasks),
         training=summary,

@@ -537,6 +537,7 @@ def test_state_keys_train_on_named_columns_and_the_policy_picks_them(dataset, tm
     model, normalizer, config = load_checkpoint(path)
     assert config.state_index == (0, 2) and model.state_dim == 2 and normalizer.state_dim == 2
     assert config.train["state_keys"] == [".*_pos"]
+    assert "--state-keys '.*_pos'" in (path / "MODEL_CARD.md").read_text()  # the recipe reproduces it
     policy = load_policy(path, solver="euler:n=2")
     policy.warmup()  # the model's own example obs is put back into the env's column order
     full = np.array([0.3, 123.0, 2.0], np.float32)

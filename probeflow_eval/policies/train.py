@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import re
+import shlex
 import time
 from pathlib import Path
 from typing import Any
@@ -384,10 +385,10 @@ def _reproduce_command(train: dict[str, Any], data: str | None, out: Path) -> st
     """Every option spelled out, so a change of defaults does not change what it reproduces."""
     parts = ["probeflow-eval train", f"--data {data}", f"--out {out.name}"]
     for key, value in train.items():
-        if key == "progress" or (key == "tasks" and value is None):
+        if key == "progress" or (key in ("tasks", "state_keys") and value is None):
             continue
-        if key == "tasks":
-            parts.append(f"--tasks {','.join(value)}")
+        if key in ("tasks", "state_keys"):
+            parts.append(f"--{key.replace('_', '-')} {shlex.quote(','.join(value))}")
         elif key == "use_task_id":
             parts.append("--task-id" if value else "--no-task-id")
         else:

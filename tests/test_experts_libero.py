@@ -53,7 +53,7 @@ def test_bad_task_is_a_value_error():
     with pytest.raises(ValueError, match="supports the tasks"):
         make_libero_expert("pick_up_the_unicorn_and_place_it_in_the_basket", [])
     with pytest.raises(ValueError, match="supports the tasks"):
-        make_libero_expert(TASKS["libero_goal"][0], [])
+        make_libero_expert(TASKS["libero_90"][0], [])
 
 
 def test_object_missing_from_layout_is_a_value_error():
@@ -115,3 +115,33 @@ def test_bowl_rim_needs_a_bowl_expert_and_a_valid_side():
         EXPERT_STYLES.get("bowl_rim")(can, "ketchup")
     with pytest.raises(ValueError, match="rim_side must be -1 or \+1"):
         LiberoPickPlaceExpert(layout, "ketchup_1", "basket_1", kind="bowl", rim_side=0)
+
+
+@pytest.mark.sim
+def test_goals_the_expert_has_no_primitive_for_are_named():
+    pytest.importorskip("libero")
+    with pytest.raises(ValueError, match=r"\(Open wooden_cabinet_1_middle_region\) needs a primitive"):
+        make_libero_expert(TASKS["libero_goal"][0], [])  # open the middle drawer
+    layout = [("robot0_eef_pos", 3), ("akita_black_bowl_1_pos", 3)]
+    with pytest.raises(ValueError, match="'flat_stove_1_cook_region' is a fixture or a region of one"):
+        make_libero_expert(TASKS["libero_goal"][1], layout)  # put the bowl on the stove
+
+
+@pytest.mark.sim
+def test_two_pick_and_places_in_a_row_solve_a_libero_10_task():
+    """libero_10 "put both the alphabet soup and the tomato sauce in the basket": a sequence of two experts."""
+    pytest.importorskip("libero")
+    from probeflow_eval.envs import make_env
+    from probeflow_eval.experts import make_expert
+    from probeflow_eval.experts.libero import LiberoSequenceExpert
+
+    task = TASKS["libero_10"][0]
+    expert = make_expert("scripted", "libero_10", task).base
+    assert isinstance(expert, LiberoSequenceExpert)
+    assert [(e.obj, e.target) for e in expert.experts] == [("alphabet_soup_1", "basket_1"), ("tomato_sauce_1", "basket_1")]
+    env = make_env("libero_10", task, seed=0)
+    try:
+        assert _run(env, expert, seed=1)
+        assert expert.index == 1  # the second pick-and-place finished it
+    finally:
+        env.close()

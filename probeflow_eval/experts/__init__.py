@@ -68,7 +68,7 @@ def _libero_expert(suite: str) -> Callable[[str], BaseExpert]:
     return factory
 
 
-for _suite in ("libero_object", "libero_spatial"):
+for _suite in ("libero_object", "libero_spatial", "libero_goal", "libero_10"):
     BASE_EXPERTS.register(_suite)(_libero_expert(_suite))
 
 

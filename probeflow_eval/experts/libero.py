@@ -1,9 +1,13 @@
 """A scripted pick-and-place expert for LIBERO, on privileged state (object poses) and OSC_POSE deltas.
 
-Supported: ``libero_object`` ("pick up the X and place it in the basket") and ``libero_spatial`` ("pick up the
-black bowl ... and place it on the plate"). Which object to pick and where to put it come from the task's BDDL
-file (``obj_of_interest`` and the goal ``(In obj region)`` / ``(On obj target)``), so the right one of several
-identical bowls is picked; the names index ``env.state_layout``.
+Supported: every LIBERO task whose goal is putting objects in / on other objects of the state: ``libero_object``
+("pick up the X and place it in the basket"), ``libero_spatial`` ("pick up the black bowl ... and place it on the
+plate"), ``libero_goal``'s "put the cream cheese in the bowl" and "put the bowl on the plate", and ``libero_10``'s
+"put both X and Y in the basket" (two pick-and-places in a row, :class:`LiberoSequenceExpert`). Which object goes
+where comes from the task's BDDL goal (``(In obj region)`` / ``(On obj target)``), so the right one of several
+identical bowls is picked; the names index ``env.state_layout``. Goals that need another primitive (open a
+drawer, turn on the stove) or put things on fixtures (the stove, the cabinet top, the rack: not in the state)
+are a ``ValueError`` that says so.
 
 A state machine: above the object -> down to grasp height -> close (wait) -> lift -> above the container ->
 down -> open -> back up. Position actions are ``clip(gain * error, -1, 1)``; orientation actions are 0. Descents
@@ -24,6 +28,9 @@ tasks x init states 0-4 (every task 5/5), and 150/150 over init states 5-19 (suc
 -y rim 39/50 (5/5 on tasks 0-3, 5, 7, 8; 4/5 on task 9, bowl on the wooden cabinet; 0/5 on task 6, next to the
 cookie box, where the hand is blocked on that side). Task 4 (bowl in the top drawer of the cabinet) fails on
 both: the bowl would have to come out of the drawer sideways first; lifting it catches on the cabinet.
+``libero_goal`` init states 0-9: cream cheese in the bowl 10/10, bowl on the plate 10/10. ``libero_10`` init states
+0-9: the three "put both ... in the basket" tasks 30/30 (~245-275 steps); the two mugs on two plates 1/3 (not
+listed as covered).
 
 ``expert.reset`` is optional: a jump of the hand or the target between two calls (a new episode) resets the
 state machine too, so the expert also works as a plain ``BaseExpert`` (``get_action`` only).
@@ -39,7 +46,7 @@ import numpy as np
 
 from probeflow_eval.envs.libero import TASKS
 
-SUPPORTED_SUITES = ("libero_object", "libero_spatial")
+SUPPORTED_SUITES = ("libero_object", "libero_spatial", "libero_goal", "libero_10")
 
 #: Width (m) of each libero_object object across the fingers (world y, the closing direction of the fingers with
 #: the hand's home orientation), from the collision geometry in its init states. Before the descent the fingers
@@ -68,9 +75,13 @@ def _suite_of(task: str) -> str:
     raise ValueError(f"the LIBERO expert supports the tasks of {', '.join(SUPPORTED_SUITES)}, got {task!r}")
 
 
+#: BDDL goal predicates the expert has a primitive for: put an object in / on another object of the state.
+PLACE_PREDICATES = ("in", "on")
+
+
 @functools.cache
-def _bddl_objects(suite: str, task: str) -> tuple[str, str]:
-    """(object to pick, object to place it in/on) from the task's BDDL goal, e.g. ('akita_black_bowl_1', 'plate_1')."""
+def _bddl_goals(suite: str, task: str) -> tuple[tuple[str, ...], ...]:
+    """Every clause of the task's BDDL goal, e.g. (('on', 'akita_black_bowl_1', 'plate_1'),)."""
     import contextlib
     import io
     import os
@@ -83,22 +94,29 @@ def _bddl_objects(suite: str, task: str) -> tuple[str, str]:
     path = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
     with open(path) as f:
         text = f.read()
-    goal = re.search(r"\(:goal\s*\(And\s*\((In|On)\s+([^\s()]+)\s+([^\s()]+)\s*\)", text, re.IGNORECASE)
+    goal = re.search(r"\(:goal\s*\(And((?:\s*\([^()]*\))+)\s*\)", text, re.IGNORECASE)
     if goal is None:
-        raise ValueError(f"no (In|On obj target) goal in {path}")
-    obj, target = goal.group(2), goal.group(3)
-    target = re.sub(r"_contain_region$", "", target)
-    return obj, target
+        raise ValueError(f"no (:goal (And ...)) in {path}")
+    return tuple(tuple(c.split()) for c in re.findall(r"\(([^()]*)\)", goal.group(1)))
 
 
-def _task_objects(suite: str, task: str) -> tuple[str, str]:
+def _task_goals(suite: str, task: str) -> tuple[tuple[str, str], ...]:
+    """(object, target object) for each pick-and-place of the task, in the goal's order; a ValueError naming the
+    first goal the expert has no primitive for (opening drawers, turning knobs, regions of fixtures)."""
     try:
-        return _bddl_objects(suite, task)
+        clauses = _bddl_goals(suite, task)
     except ImportError:  # no LIBERO: fall back to the instruction (libero_object's names are unique)
         m = re.match(r"pick_up_the_(.+)_and_place_it_in_the_basket$", task)
         if m is None:
             raise
-        return f"{m.group(1)}_1", "basket_1"
+        return ((f"{m.group(1)}_1", "basket_1"),)
+    goals = []
+    for clause in clauses:
+        if clause[0].lower() not in PLACE_PREDICATES or len(clause) != 3:
+            raise ValueError(f"{task}: the goal ({' '.join(clause)}) needs a primitive the scripted expert does not "
+                             f"have (it can put objects {' or '.join(PLACE_PREDICATES)} other objects)")
+        goals.append((clause[1], re.sub(r"_contain_region$", "", clause[2])))
+    return tuple(goals)
 
 
 class LiberoPickPlaceExpert:
@@ -123,6 +141,7 @@ class LiberoPickPlaceExpert:
         max_retries: int = 2,
         bowl_rim: float = 0.047,
         rim_side: int = 1,
+        surface: float | None = None,
     ) -> None:
         if kind not in ("object", "bowl"):
             raise ValueError(f"kind must be 'object' or 'bowl', got {kind!r}")
@@ -142,6 +161,10 @@ class LiberoPickPlaceExpert:
         self.obj, self.target, self.kind = obj, target, kind
         self._obj, self._tgt = offsets[f"{obj}_pos"], offsets[f"{target}_pos"]
         self.gain, self.hover, self.carry_z = gain, hover, carry_z
+        #: height of what the objects stand on; None: the target's base height at the episode's start
+        #: (libero_object's floor is z = 0; the table scenes' top is at z ~ 0.9). Heights above are relative to it.
+        self.surface = surface
+        self._surface = 0.0 if surface is None else float(surface)
         self.close_steps, self.open_steps, self.stall_steps = close_steps, open_steps, stall_steps
         width = OBJECT_WIDTH.get(re.sub(r"_\d+$", "", obj))
         # off by default: holding a gap takes 0 (hold) commands between +-1 that robosuite integrates by sign, and a
@@ -164,6 +187,8 @@ class LiberoPickPlaceExpert:
         self._hold_xy = None
         self._retries = 0
         self._obj_z0 = None if state is None else float(state[self._obj][2])
+        if state is not None:
+            self._surface = float(state[self._tgt][2]) if self.surface is None else float(self.surface)
         self._dx = 0.0  # grasp point offset along x, away from the nearest neighbour
         self._dy = 0.0  # bowls: the rim, at one end along the fingers' closing axis y
         if state is not None and self.kind == "bowl":
@@ -174,7 +199,7 @@ class LiberoPickPlaceExpert:
             if np.linalg.norm(near[:2] - obj[:2]) < 0.14:
                 self._dx = self.slack_x * (1.0 if obj[0] >= near[0] else -1.0)
         self._grip_dz = 0.0  # hand z minus object z once grasped
-        self._half_h = None if state is None else max(float(state[self._obj][2]), 0.005)
+        self._half_h = None if state is None else max(float(state[self._obj][2]) - self._surface, 0.005)
         self._last = None if state is None else state.copy()
 
     def reset(self, state: np.ndarray, episode: int) -> None:
@@ -204,7 +229,7 @@ class LiberoPickPlaceExpert:
         if self.kind == "bowl":  # the wall, ~1.5 cm below the rim (LIBERO's bowls are ~5 cm tall)
             return float(obj[2]) + 0.036
         # cans, boxes and bottles: the middle, high enough for the fingertips to clear the floor
-        return max(float(obj[2]), 0.012)
+        return max(float(obj[2]), self._surface + 0.012)
 
     def get_action(self, state: np.ndarray) -> np.ndarray:
         state = np.asarray(state, dtype=np.float64)
@@ -224,7 +249,8 @@ class LiberoPickPlaceExpert:
             if self.kind == "bowl":  # a bowl's position is its base, on the table
                 hover = z0 + 0.12
             else:
-                hover = max(self._grasp_z(obj) + self.hover, 2.0 * z0 + 0.07, 0.15)
+                s0 = self._surface
+                hover = max(self._grasp_z(obj) + self.hover, s0 + 2.0 * (z0 - s0) + 0.07, s0 + 0.15)
             goal = np.array([obj[0] + self._dx, obj[1] + self._dy, hover])
             if np.linalg.norm(goal[:2] - hand[:2]) < 0.008 and abs(goal[2] - hand[2]) < 0.03 or self._t > 80:
                 self._next("descend")
@@ -303,7 +329,7 @@ class LiberoPickPlaceExpert:
     def _carry(self) -> float:
         if self.kind == "bowl" and self._obj_z0 is not None:
             return self._obj_z0 + 0.15
-        return self.carry_z
+        return self._surface + self.carry_z
 
     def _release_z(self, tgt: np.ndarray) -> float:
         """Object-centre height to open the gripper at, above the container."""
@@ -313,15 +339,61 @@ class LiberoPickPlaceExpert:
         return float(tgt[2]) + 0.05 + half  # into the basket: bottom ~5 cm above its base
 
 
-def make_libero_expert(task: str, layout: Sequence[tuple[str, int]], **kwargs: float) -> LiberoPickPlaceExpert:
-    """The scripted expert for a ``libero_object`` or ``libero_spatial`` task, given its env's ``state_layout``.
+def make_libero_expert(task: str, layout: Sequence[tuple[str, int]], **kwargs: float) -> LiberoPickPlaceExpert | LiberoSequenceExpert:
+    """The scripted expert for a LIBERO pick-and-place task, given its env's ``state_layout``: one
+    :class:`LiberoPickPlaceExpert`, or a :class:`LiberoSequenceExpert` when the goal puts several objects.
 
-    Unknown or unsupported tasks are a ``ValueError``.
+    Unknown tasks, goals without a primitive and targets that are fixtures (not in the state) are ``ValueError``s.
     """
     suite = _suite_of(task)
-    obj, target = _task_objects(suite, task)
-    kind = "bowl" if suite == "libero_spatial" else "object"
-    return LiberoPickPlaceExpert(layout, obj, target, kind=kind, **kwargs)
+    if suite == "libero_object":
+        kwargs = {"surface": 0.0, **kwargs}  # objects on the floor; the other suites' stand on a table
+    goals = _task_goals(suite, task)
+    names = {name for name, _ in layout}
+    for _, target in goals:
+        if f"{target}_pos" not in names and layout:
+            raise ValueError(f"{task}: the target {target!r} is a fixture or a region of one, not an object in the state; "
+                             "the scripted expert places objects in or on other objects only")
+    experts = [
+        LiberoPickPlaceExpert(layout, obj, target, kind="bowl" if "bowl" in obj else "object", **kwargs)
+        for obj, target in goals
+    ]
+    return experts[0] if len(experts) == 1 else LiberoSequenceExpert(experts)
+
+
+class LiberoSequenceExpert:
+    """Several pick-and-places in a row (libero_10's "put both X and Y in the basket"): each sub-expert runs until
+    it has let go and lifted the hand, then the next one starts from the scene as it is then."""
+
+    n_modes = 1
+    kind = "sequence"
+
+    def __init__(self, experts: Sequence[LiberoPickPlaceExpert]) -> None:
+        if len(experts) < 2:
+            raise ValueError(f"a sequence needs at least two experts, got {len(experts)}")
+        self.experts = list(experts)
+        self.mode, self.index = 0, 0
+        self._last: np.ndarray | None = None
+
+    @property
+    def phase(self) -> str:
+        return f"{self.index}:{self.experts[self.index].phase}"
+
+    def reset(self, state: np.ndarray, episode: int) -> None:
+        self.index, self._last = 0, np.asarray(state, dtype=np.float64).copy()
+        self.experts[0].reset(state, episode)
+
+    def get_action(self, state: np.ndarray) -> np.ndarray:
+        state = np.asarray(state, dtype=np.float64)
+        if self._last is None or np.linalg.norm(state[:3] - self._last[:3]) > 0.06:  # a new episode
+            self.reset(state, 0)
+        self._last = state.copy()
+        current = self.experts[self.index]
+        if current.phase == "done" and state[2] > current._carry - 0.03 and self.index + 1 < len(self.experts):
+            self.index += 1
+            current = self.experts[self.index]
+            current.reset(state, 0)
+        return current.get_action(state)
 
 
 def _layout_of(suite: str, task: str) -> tuple[tuple[str, int], ...]:

@@ -91,7 +91,7 @@ def markdown_table(summaries: list[SolverSummary]) -> str:
         lo, hi = s.success_ci95
         lines.append(
             f"| `{s.solver}` | {s.steps:.1f} | {s.nfe:.1f} | {s.encoder_ms:.2f} | {s.solver_ms:.2f} | {s.total_ms:.2f} "
-            f"| {100 * s.success_mean:.1f} ± {100 * s.success_std:.1f} | {100 * lo:.0f}–{100 * hi:.0f} |"
+            f"| {100 * s.success_mean:.1f} ± {_std(s)} | {100 * lo:.0f}–{100 * hi:.0f} |"
         )
     return "\n".join(lines)
 
@@ -102,3 +102,8 @@ def per_task_table(summaries: list[SolverSummary]) -> str:
     for s in summaries:
         lines.append(f"| `{s.solver}` | " + " | ".join(f"{100 * s.per_task.get(t, math.nan):.0f}" for t in tasks) + " |")
     return "\n".join(lines)
+
+
+def _std(s: SolverSummary) -> str:
+    """The std over seeds, or "n/a" with one seed (a 0 there would read as a measured spread)."""
+    return f"{100 * s.success_std:.1f}" if s.seeds > 1 else "n/a (1 seed)"

@@ -13,6 +13,7 @@ from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
 from probeflow_eval.experts import EXPERT_STYLES, make_expert
 
 #: Demonstrations use env seeds from here on; evaluation seeds stay below it, so no test scene is a demo scene.
+#: (Suites with a fixed set of scenes map seeds onto it, LIBERO as init state = seed % 50: use ``first_scene``.)
 DEMO_SEED_BASE = 100_000
 
 

@@ -209,7 +209,7 @@ def expert_table(data_dirs: list[Path]) -> str:
             per_mode = ", ".join(
                 f"mode {m}: {int(demos.success[demos.mode == m].sum())}/{int((demos.mode == m).sum())}" for m in modes
             ) if len(modes) > 1 else "-"
-            scenes = len(set((demos.seed % 50).tolist())) if data.meta.get("suite", "").startswith("libero") else len(set(demos.seed.tolist()))
+            scenes = len(set(demos.seed.tolist()))  # one seed per scene (a multimodal expert shows each in every mode)
             lines.append(f"| `{Path(root).name}` | `{style}` | {task} | {scenes} | {ok}/{n} ({100 * ok / n:.0f}%) | {per_mode} |")
         lines.append(f"| `{Path(root).name}` | `{style}` | **all** | | **{total_ok}/{total} ({100 * total_ok / max(total, 1):.1f}%)** | |")
     if made:

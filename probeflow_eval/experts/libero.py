@@ -10,7 +10,8 @@ drawer, turn on the stove) or put things on fixtures (the stove, the cabinet top
 are a ``ValueError`` that says so.
 
 A state machine: above the object -> down to grasp height -> close (wait) -> lift -> above the container ->
-down -> open -> back up. Position actions are ``clip(gain * error, -1, 1)``; orientation actions are 0. Descents
+down -> open -> back up. Position actions are ``clip(gain * error, -1, 1)``; orientation actions are 0 (but a turn
+about z when ``yaw_deg`` is set). Descents
 end within a tolerance or when the hand stalls (it rests on the object or the table); while holding, the
 controller lags ~1 cm under the load, so the carry phases use looser tolerances.
 
@@ -21,13 +22,15 @@ controller lags ~1 cm under the load, so the carry phases use looser tolerances.
 
 Bowls are gripped by the rim, at its +y end by default (``rim_side``): the fingers close along world y, so they
 straddle the bowl's wall only at its two y-ends. The ``bowl_rim`` expert style uses both ends as two modes.
+Where that is blocked, ``yaw_deg`` turns the hand about z first and the ends of the turned closing axis are used
+(``TASK_SETTINGS`` holds such per-task settings, measured).
 
 Measured (``terminate_on_success=True``, suite step budgets, 2-core CPU): ``libero_object`` 50/50 over its 10
 tasks x init states 0-4 (every task 5/5), and 150/150 over init states 5-19 (success comes after ~105-130 steps,
 ~2 s per episode). ``libero_spatial``, init states 10-14: the +y rim 45/50 (5/5 on every task but task 4), the
 -y rim 39/50 (5/5 on tasks 0-3, 5, 7, 8; 4/5 on task 9, bowl on the wooden cabinet; 0/5 on task 6, next to the
-cookie box, where the hand is blocked on that side). Task 4 (bowl in the top drawer of the cabinet) fails on
-both: the bowl would have to come out of the drawer sideways first; lifting it catches on the cabinet.
+cookie box, where the hand is blocked on that side). Task 4 (bowl in the top drawer of the cabinet) needs the
+hand turned (``TASK_SETTINGS``): then 49/50 (rim side +1) and 47/50 (-1) over init states 0-49.
 ``libero_goal`` init states 0-9: cream cheese in the bowl 10/10, bowl on the plate 10/10. ``libero_10`` init states
 0-9: the three "put both ... in the basket" tasks 30/30 (~245-275 steps); the two mugs on two plates 1/3 (not
 listed as covered).
@@ -66,6 +69,20 @@ OBJECT_WIDTH = {
 #: The flat boxes are ~8 cm long along world x: they can be gripped off-centre by up to this much, which moves the
 #: hand away from a close neighbour (the hand, wider than the fingers, otherwise lands on it).
 GRASP_SLACK_X = {"cream_cheese": 0.022, "butter": 0.02, "chocolate_pudding": 0.022}
+
+
+#: Per-task expert settings, measured. ``libero_spatial`` task 4's bowl stands in the open top drawer of a cabinet
+#: turned 154 deg: with the fingers closing along world y, the +y end of the rim is against the drawer's front
+#: panel and the -y end under the cabinet's top. Turned by 65 deg, the fingers close across the drawer's width
+#: (20 cm inside, the bowl ~10 cm) and grip the rim's ends along it, 3.2 cm out from the bowl's centre instead of
+#: 4.7 so that the outer finger clears the drawer's side wall. Measured, init states 0-49: rim side +1 49/50,
+#: -1 47/50 (without the turn: 0/5).
+TASK_SETTINGS: dict[str, dict[str, float]] = {
+    "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate": {
+        "yaw_deg": 65.0,
+        "bowl_rim": 0.032,
+    },
+}
 
 
 def _suite_of(task: str) -> str:
@@ -142,6 +159,8 @@ class LiberoPickPlaceExpert:
         bowl_rim: float = 0.047,
         rim_side: int = 1,
         surface: float | None = None,
+        yaw_deg: float = 0.0,
+        yaw_gain: float = 2.0,
     ) -> None:
         if kind not in ("object", "bowl"):
             raise ValueError(f"kind must be 'object' or 'bowl', got {kind!r}")
@@ -150,6 +169,10 @@ class LiberoPickPlaceExpert:
         self.bowl_rim = bowl_rim
         #: which y-end of the bowl's rim the fingers straddle (bowls only)
         self.rim_side = rim_side
+        #: turn the hand by this much about world z (counter-clockwise seen from above) before the descent, so the
+        #: fingers close along world y rotated by it; the rim is gripped at the ends of that axis. 0: never turn.
+        self.yaw = float(np.radians(yaw_deg))
+        self.yaw_gain = yaw_gain
         offsets, i = {}, 0
         for name, width in layout:
             offsets[name] = slice(i, i + width)
@@ -160,6 +183,9 @@ class LiberoPickPlaceExpert:
                 raise ValueError(f"object {name!r} is not in the state layout; it has {', '.join(objects)}")
         self.obj, self.target, self.kind = obj, target, kind
         self._obj, self._tgt = offsets[f"{obj}_pos"], offsets[f"{target}_pos"]
+        if self.yaw and "robot0_eef_axis_angle" not in offsets:
+            raise ValueError("turning the hand (yaw_deg != 0) needs robot0_eef_axis_angle in the state layout")
+        self._rot = offsets.get("robot0_eef_axis_angle")
         self.gain, self.hover, self.carry_z = gain, hover, carry_z
         #: height of what the objects stand on; None: the target's base height at the episode's start
         #: (libero_object's floor is z = 0; the table scenes' top is at z ~ 0.9). Heights above are relative to it.
@@ -192,7 +218,8 @@ class LiberoPickPlaceExpert:
         self._dx = 0.0  # grasp point offset along x, away from the nearest neighbour
         self._dy = 0.0  # bowls: the rim, at one end along the fingers' closing axis y
         if state is not None and self.kind == "bowl":
-            self._dy = self.bowl_rim * self.rim_side
+            self._dy = self.bowl_rim * self.rim_side * np.cos(self.yaw)
+            self._dx -= self.bowl_rim * self.rim_side * np.sin(self.yaw)
         if state is not None and self.slack_x > 0 and self._others:
             obj = state[self._obj]
             near = min((state[o] for o in self._others), key=lambda p: float(np.linalg.norm(p[:2] - obj[:2])))
@@ -252,7 +279,8 @@ class LiberoPickPlaceExpert:
                 s0 = self._surface
                 hover = max(self._grasp_z(obj) + self.hover, s0 + 2.0 * (z0 - s0) + 0.07, s0 + 0.15)
             goal = np.array([obj[0] + self._dx, obj[1] + self._dy, hover])
-            if np.linalg.norm(goal[:2] - hand[:2]) < 0.008 and abs(goal[2] - hand[2]) < 0.03 or self._t > 80:
+            turned = abs(self._yaw_error(state)) < 0.05
+            if np.linalg.norm(goal[:2] - hand[:2]) < 0.008 and abs(goal[2] - hand[2]) < 0.03 and turned or self._t > 80:
                 self._next("descend")
         if self.phase == "descend":
             goal = np.array([obj[0] + self._dx, obj[1] + self._dy, self._grasp_z(obj)])
@@ -311,8 +339,18 @@ class LiberoPickPlaceExpert:
     def _move(self, goal: np.ndarray, hand: np.ndarray, grip: float) -> np.ndarray:
         action = np.zeros(7, dtype=np.float32)
         action[:3] = np.clip(self.gain * (goal - hand), -1.0, 1.0)
+        if self.yaw:
+            action[5] = np.clip(self.yaw_gain * self._yaw_error(self._last), -1.0, 1.0)
         action[6] = grip
         return action
+
+    def _yaw_error(self, state: np.ndarray) -> float:
+        """Signed angle (rad, about world z) from the fingers' closing axis to where ``yaw`` wants it."""
+        if not self.yaw:
+            return 0.0
+        axis = _rotation(state[self._rot])[:, 1]  # the fingers close along the hand's y axis: world -y at home
+        want = -np.pi / 2 + self.yaw
+        return float((want - np.arctan2(axis[1], axis[0]) + np.pi) % (2 * np.pi) - np.pi)
 
     def _aperture_action(self, state: np.ndarray) -> float:
         """Gripper command holding the finger gap near ``aperture`` (robosuite integrates the command's sign)."""
@@ -339,6 +377,16 @@ class LiberoPickPlaceExpert:
         return float(tgt[2]) + 0.05 + half  # into the basket: bottom ~5 cm above its base
 
 
+def _rotation(axis_angle: np.ndarray) -> np.ndarray:
+    """Rotation matrix of an axis-angle vector (Rodrigues)."""
+    theta = float(np.linalg.norm(axis_angle))
+    if theta < 1e-9:
+        return np.eye(3)
+    k = np.asarray(axis_angle, dtype=np.float64) / theta
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * K @ K
+
+
 def make_libero_expert(task: str, layout: Sequence[tuple[str, int]], **kwargs: float) -> LiberoPickPlaceExpert | LiberoSequenceExpert:
     """The scripted expert for a LIBERO pick-and-place task, given its env's ``state_layout``: one
     :class:`LiberoPickPlaceExpert`, or a :class:`LiberoSequenceExpert` when the goal puts several objects.
@@ -346,6 +394,7 @@ def make_libero_expert(task: str, layout: Sequence[tuple[str, int]], **kwargs: f
     Unknown tasks, goals without a primitive and targets that are fixtures (not in the state) are ``ValueError``s.
     """
     suite = _suite_of(task)
+    kwargs = {**TASK_SETTINGS.get(task, {}), **kwargs}
     if suite == "libero_object":
         kwargs = {"surface": 0.0, **kwargs}  # objects on the floor; the other suites' stand on a table
     goals = _task_goals(suite, task)

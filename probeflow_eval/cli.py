@@ -122,7 +122,8 @@ def collect_command(
     suite: str = typer.Option("metaworld_mt50", "--suite", help="env suite"),
     tasks: str = typer.Option(..., "--tasks", help="comma-separated tasks or groups, or 'all'"),
     episodes: int = typer.Option(50, "--episodes", help="demonstrations per task"),
-    style: str = typer.Option("via_point", "--style", help="expert style: scripted (one mode) or via_point (multimodal)"),
+    style: str = typer.Option("via_point", "--style", help="expert style: scripted (one mode), or multimodal: wall_detour "
+                 "(MetaWorld's walls), bowl_rim (libero_spatial), via_point"),
     seed: int = typer.Option(0, "--seed", help="collection seed (demo scenes never overlap evaluation scenes)"),
     max_steps: int = typer.Option(500, "--max-steps", help="step limit per demonstration"),
     first_scene: int = typer.Option(0, "--first-scene", help="scene of the first demo; LIBERO: 10 holds out the "

@@ -8,9 +8,10 @@ is a bad action. The multimodal styles are built so that it is:
 - ``wall_detour`` (the benchmark's): go around MetaWorld's wall past its left or its right end, below its top.
   Both routes succeed; their average runs into the wall (measured: the per-step mean of the two experts'
   actions fails every episode).
-- ``bowl_rim`` (LIBERO's, ``libero_spatial``): grip the black bowl's rim on its +y or its -y side. Both
-  grasps succeed; their average is a grasp at the bowl's centre, where the fingers close on nothing but air
-  (measured: replaying the per-step mean of the two experts' actions fails every episode).
+- ``bowl_rim`` (LIBERO's, ``libero_spatial``): hover over the black bowl's centre, then grip its rim on its +y
+  or its -y side. Both grasps succeed; the two modes share their path up to the hover and branch there, where
+  their average is a grasp at the bowl's centre and the fingers close on nothing but air (measured: replaying
+  the per-step mean of the two experts' actions fails every episode).
 - ``via_point``: detour through a via-point left or right of the direct path, then the scripted expert. In
   free space the average path still works, so this one separates solvers only weakly (measured; kept as a
   milder multimodal setting).
@@ -201,8 +202,10 @@ class BowlRimExpert:
     """Pick LIBERO's bowl by its rim on the +y (mode 0) or the -y (mode 1) side, then place it as the base expert.
 
     The fingers close along world y, so they straddle the bowl's wall only where it runs along x: at the two
-    y-ends of the rim. A policy that averages the modes grips at the centre of the bowl, ~4.7 cm from either
-    wall, and lifts nothing. For ``libero_spatial`` (the base expert must be a bowl-picking
+    y-ends of the rim (or, where the base expert turns the hand, at the ends of its turned closing axis). Both
+    modes first hover over the bowl's centre (``centre_first``), so they are one path up to there and branch
+    late, as ``wall_detour``'s routes do at the wall. A policy that averages the modes grips at the centre of the
+    bowl, ~4.7 cm from either wall, and lifts nothing. For ``libero_spatial`` (the base expert must be a bowl-picking
     :class:`~probeflow_eval.experts.libero.LiberoPickPlaceExpert`).
     """
 
@@ -212,6 +215,7 @@ class BowlRimExpert:
         if getattr(base, "kind", None) != "bowl":
             raise ValueError(f"expert style 'bowl_rim' needs a bowl-picking LIBERO expert (libero_spatial), not one for {task!r}")
         self.base, self.task, self.mode = base, task, 0
+        base.centre_first = True  # both modes pass over the bowl's centre and branch there
 
     def reset(self, state: np.ndarray, episode: int) -> None:
         self.mode = episode % self.n_modes

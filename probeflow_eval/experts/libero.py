@@ -9,11 +9,11 @@ identical bowls is picked; the names index ``env.state_layout``. Goals that need
 drawer, turn on the stove) or put things on fixtures (the stove, the cabinet top, the rack: not in the state)
 are a ``ValueError`` that says so.
 
-A state machine: above the object -> down to grasp height -> close (wait) -> lift -> above the container ->
-down -> open -> back up. Position actions are ``clip(gain * error, -1, 1)``; orientation actions are 0 (but a turn
-about z when ``yaw_deg`` is set). Descents
-end within a tolerance or when the hand stalls (it rests on the object or the table); while holding, the
-controller lags ~1 cm under the load, so the carry phases use looser tolerances.
+A state machine: (over the object's centre, with ``centre_first``) -> over the grasp point -> down to grasp
+height -> close (wait) -> lift -> above the container -> down -> open -> back up. Position actions are
+``clip(gain * error, -1, 1)``; orientation actions are 0, but for a turn about z when ``yaw_deg`` is set.
+Descents end within a tolerance or when the hand stalls (it rests on the object or the table); while holding,
+the controller lags ~1 cm under the load, so the carry phases use looser tolerances.
 
 >>> env = make_env("libero_object", task, seed=0)
 >>> expert = make_libero_expert(task, env.state_layout)
@@ -21,9 +21,10 @@ controller lags ~1 cm under the load, so the carry phases use looser tolerances.
 >>> action = expert.get_action(obs["state"])
 
 Bowls are gripped by the rim, at its +y end by default (``rim_side``): the fingers close along world y, so they
-straddle the bowl's wall only at its two y-ends. The ``bowl_rim`` expert style uses both ends as two modes.
-Where that is blocked, ``yaw_deg`` turns the hand about z first and the ends of the turned closing axis are used
-(``TASK_SETTINGS`` holds such per-task settings, measured).
+straddle the bowl's wall only at its two y-ends. The ``bowl_rim`` expert style uses both ends as two modes, after
+a common hover over the bowl's centre (``centre_first``; init states 10-14, tasks 0-5, 7-9: +y 44/45, -y 44/45,
+the per-step mean of the two 0/45). Where that is blocked, ``yaw_deg`` turns the hand about z first and the ends
+of the turned closing axis are used (``TASK_SETTINGS`` holds such per-task settings, measured).
 
 Measured (``terminate_on_success=True``, suite step budgets, 2-core CPU): ``libero_object`` 50/50 over its 10
 tasks x init states 0-4 (every task 5/5), and 150/150 over init states 5-19 (success comes after ~105-130 steps,
@@ -161,6 +162,7 @@ class LiberoPickPlaceExpert:
         surface: float | None = None,
         yaw_deg: float = 0.0,
         yaw_gain: float = 2.0,
+        centre_first: bool = False,
     ) -> None:
         if kind not in ("object", "bowl"):
             raise ValueError(f"kind must be 'object' or 'bowl', got {kind!r}")
@@ -173,6 +175,9 @@ class LiberoPickPlaceExpert:
         #: fingers close along world y rotated by it; the rim is gripped at the ends of that axis. 0: never turn.
         self.yaw = float(np.radians(yaw_deg))
         self.yaw_gain = yaw_gain
+        #: first hover over the object's centre, then move over the grasp point: the two rim modes then share their
+        #: path up to that point and branch there, where their average is a grasp at the centre
+        self.centre_first = centre_first
         offsets, i = {}, 0
         for name, width in layout:
             offsets[name] = slice(i, i + width)
@@ -209,7 +214,7 @@ class LiberoPickPlaceExpert:
         self._init(None)
 
     def _init(self, state: np.ndarray | None) -> None:
-        self.phase, self._t, self._stall, self._best = "above", 0, 0, np.inf
+        self.phase, self._t, self._stall, self._best = "centre" if self.centre_first else "above", 0, 0, np.inf
         self._hold_xy = None
         self._retries = 0
         self._obj_z0 = None if state is None else float(state[self._obj][2])
@@ -238,7 +243,7 @@ class LiberoPickPlaceExpert:
             return True
         return bool(
             np.linalg.norm(state[:3] - self._last[:3]) > 0.06
-            or (self.phase in ("above", "descend") and np.linalg.norm(state[self._obj] - self._last[self._obj]) > 0.06)
+            or (self.phase in ("centre", "above", "descend") and np.linalg.norm(state[self._obj] - self._last[self._obj]) > 0.06)
         )
 
     def _next(self, phase: str) -> None:
@@ -267,18 +272,14 @@ class LiberoPickPlaceExpert:
         self._t += 1
         grip = -1.0
         goal = hand.copy()
-        if self.phase in ("above", "descend"):
+        if self.phase in ("centre", "above", "descend"):
             grip = self._aperture_action(state)
+        if self.phase == "centre":
+            goal = np.array([obj[0], obj[1], self._hover_z(obj)])
+            if np.linalg.norm(goal[:2] - hand[:2]) < 0.01 and abs(goal[2] - hand[2]) < 0.03 or self._t > 80:
+                self._next("above")
         if self.phase == "above":
-            # over the object's top (2x its initial centre height: it stands on the floor) with the fingertips,
-            # ~4 cm below the hand's site, clear of it
-            z0 = self._obj_z0 if self._obj_z0 is not None else float(obj[2])
-            if self.kind == "bowl":  # a bowl's position is its base, on the table
-                hover = z0 + 0.12
-            else:
-                s0 = self._surface
-                hover = max(self._grasp_z(obj) + self.hover, s0 + 2.0 * (z0 - s0) + 0.07, s0 + 0.15)
-            goal = np.array([obj[0] + self._dx, obj[1] + self._dy, hover])
+            goal = np.array([obj[0] + self._dx, obj[1] + self._dy, self._hover_z(obj)])
             turned = abs(self._yaw_error(state)) < 0.05
             if np.linalg.norm(goal[:2] - hand[:2]) < 0.008 and abs(goal[2] - hand[2]) < 0.03 and turned or self._t > 80:
                 self._next("descend")
@@ -335,6 +336,15 @@ class LiberoPickPlaceExpert:
         if self.phase == "done":
             goal = np.array([hand[0], hand[1], self._carry])
         return self._move(goal, hand, grip)
+
+    def _hover_z(self, obj: np.ndarray) -> float:
+        """Hand height over the object before the descent: the fingertips, ~4 cm below the hand's site, clear of its
+        top (2x its initial centre height, as it stands on the surface)."""
+        z0 = self._obj_z0 if self._obj_z0 is not None else float(obj[2])
+        if self.kind == "bowl":  # a bowl's position is its base, on the table
+            return z0 + 0.12
+        s0 = self._surface
+        return max(self._grasp_z(obj) + self.hover, s0 + 2.0 * (z0 - s0) + 0.07, s0 + 0.15)
 
     def _move(self, goal: np.ndarray, hand: np.ndarray, grip: float) -> np.ndarray:
         action = np.zeros(7, dtype=np.float32)

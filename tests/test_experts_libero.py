@@ -101,6 +101,63 @@ def test_bowl_rim_modes_succeed_and_their_average_grips_air():
         env.close()
 
 
+@pytest.mark.sim
+def test_bowl_in_the_drawer_needs_the_turned_hand():
+    """libero_spatial task 4: both rim ends work with the hand turned 65 deg about z; unturned, the fingers land
+    on the drawer's front panel and the bowl stays put."""
+    pytest.importorskip("libero")
+    from probeflow_eval.envs import make_env
+    from probeflow_eval.experts.libero import TASK_SETTINGS
+
+    task = TASKS["libero_spatial"][4]
+    assert TASK_SETTINGS[task]["yaw_deg"] == 65.0
+    env = make_env("libero_spatial", task, seed=0)
+
+    def rollout(expert):
+        obs, _ = env.reset(seed=10)
+        expert.reset(obs["state"], episode=0)
+        turns = []
+        while True:
+            action = expert.get_action(obs["state"])
+            assert np.all(action[3:5] == 0)  # only ever a turn about z
+            turns.append(action[5])
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                return bool(info["is_success"]), max(turns)
+
+    try:
+        layout = env.unwrapped.state_layout
+        for side in (1, -1):
+            ok, turn = rollout(make_libero_expert(task, layout, rim_side=side))
+            assert ok and turn > 0.5, side
+        assert rollout(make_libero_expert(task, layout, yaw_deg=0.0, bowl_rim=0.047)) == (False, 0.0)
+    finally:
+        env.close()
+
+
+def test_yaw_error_is_the_turn_still_to_go():
+    from probeflow_eval.experts.libero import _rotation
+
+    layout = [("robot0_eef_pos", 3), ("robot0_eef_axis_angle", 3), ("robot0_gripper_qpos", 2),
+              ("akita_black_bowl_1_pos", 3), ("plate_1_pos", 3)]
+    expert = LiberoPickPlaceExpert(layout, "akita_black_bowl_1", "plate_1", kind="bowl", yaw_deg=65.0)
+    home = np.zeros(14)
+    home[3:6] = [np.pi, 0.0, 0.0]  # hand pointing down: the fingers close along world -y
+    np.testing.assert_allclose(_rotation(home[3:6])[:, 1], [0.0, -1.0, 0.0], atol=1e-12)
+    assert expert._yaw_error(home) == pytest.approx(np.radians(65.0))
+    turned = home.copy()  # turned by 65 deg about world z: a half turn about (cos 32.5, sin 32.5, 0)
+    c, s = np.cos(np.radians(65.0)), np.sin(np.radians(65.0))
+    turned[3:6] = np.pi * np.array([np.cos(np.radians(32.5)), np.sin(np.radians(32.5)), 0.0])
+    np.testing.assert_allclose(_rotation(turned[3:6])[:, 1], [s, -c, 0.0], atol=1e-12)
+    assert expert._yaw_error(turned) == pytest.approx(0.0, abs=1e-9)
+    # the rim is gripped at the end of the turned closing axis
+    expert.reset(home, episode=0)
+    np.testing.assert_allclose([expert._dx, expert._dy], 0.047 * np.array([-s, c]), atol=1e-12)
+    without = [("robot0_eef_pos", 3), ("robot0_gripper_qpos", 2), ("akita_black_bowl_1_pos", 3), ("plate_1_pos", 3)]
+    with pytest.raises(ValueError, match="needs robot0_eef_axis_angle"):
+        LiberoPickPlaceExpert(without, "akita_black_bowl_1", "plate_1", kind="bowl", yaw_deg=65.0)
+
+
 def _slice(layout, obj):
     i = 0
     for name, width in layout:

@@ -31,7 +31,8 @@ tasks x init states 0-4 (every task 5/5), and 150/150 over init states 5-19 (suc
 ~2 s per episode). ``libero_spatial``, init states 10-14: the +y rim 45/50 (5/5 on every task but task 4), the
 -y rim 39/50 (5/5 on tasks 0-3, 5, 7, 8; 4/5 on task 9, bowl on the wooden cabinet; 0/5 on task 6, next to the
 cookie box, where the hand is blocked on that side). Task 4 (bowl in the top drawer of the cabinet) needs the
-hand turned (``TASK_SETTINGS``): then 49/50 (rim side +1) and 47/50 (-1) over init states 0-49.
+hand turned (``TASK_SETTINGS``): then 49/50 (rim side +1) and 47/50 (-1) over init states 0-49. The +y rim over
+init states 10-29: 198/200, every task 19/20 or 20/20.
 ``libero_goal`` init states 0-9: cream cheese in the bowl 10/10, bowl on the plate 10/10. ``libero_10`` init states
 0-9: the three "put both ... in the basket" tasks 30/30 (~245-275 steps); the two mugs on two plates 1/3 (not
 listed as covered).

@@ -205,8 +205,8 @@ class BowlRimExpert:
     y-ends of the rim (or, where the base expert turns the hand, at the ends of its turned closing axis). Both
     modes first hover over the bowl's centre (``centre_first``), so they are one path up to there and branch
     late, as ``wall_detour``'s routes do at the wall. A policy that averages the modes grips at the centre of the
-    bowl, ~4.7 cm from either wall, and lifts nothing. For ``libero_spatial`` (the base expert must be a bowl-picking
-    :class:`~probeflow_eval.experts.libero.LiberoPickPlaceExpert`).
+    bowl, ~4.7 cm from either wall, and lifts nothing. For ``libero_spatial`` (the base expert must be a
+    bowl-picking :class:`~probeflow_eval.experts.libero.LiberoPickPlaceExpert`).
     """
 
     n_modes = 2

@@ -221,11 +221,12 @@ class LiberoPickPlaceExpert:
         self._obj_z0 = None if state is None else float(state[self._obj][2])
         if state is not None:
             self._surface = float(state[self._tgt][2]) if self.surface is None else float(self.surface)
-        self._dx = 0.0  # grasp point offset along x, away from the nearest neighbour
-        self._dy = 0.0  # bowls: the rim, at one end along the fingers' closing axis y
+        # grasp point offset from the object's centre: bowls at one end of the rim along the fingers' closing axis
+        # (world y, turned by ``yaw``); flat boxes along x, away from the nearest neighbour
+        self._dx, self._dy = 0.0, 0.0
         if state is not None and self.kind == "bowl":
-            self._dy = self.bowl_rim * self.rim_side * np.cos(self.yaw)
-            self._dx -= self.bowl_rim * self.rim_side * np.sin(self.yaw)
+            self._dx = -self.bowl_rim * self.rim_side * float(np.sin(self.yaw))
+            self._dy = self.bowl_rim * self.rim_side * float(np.cos(self.yaw))
         if state is not None and self.slack_x > 0 and self._others:
             obj = state[self._obj]
             near = min((state[o] for o in self._others), key=lambda p: float(np.linalg.norm(p[:2] - obj[:2])))
@@ -244,7 +245,8 @@ class LiberoPickPlaceExpert:
             return True
         return bool(
             np.linalg.norm(state[:3] - self._last[:3]) > 0.06
-            or (self.phase in ("centre", "above", "descend") and np.linalg.norm(state[self._obj] - self._last[self._obj]) > 0.06)
+            or (self.phase in ("centre", "above", "descend")
+                and np.linalg.norm(state[self._obj] - self._last[self._obj]) > 0.06)
         )
 
     def _next(self, phase: str) -> None:

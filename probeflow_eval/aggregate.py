@@ -140,11 +140,86 @@ def _or_dash(value: float) -> str:
     return f"{value:.1f}" if math.isfinite(value) else "-"
 
 
-def per_task_table(summaries: list[SolverSummary]) -> str:
+#: more tasks than this and the per-task table turns: one row per task, one column per method
+_TASK_COLUMNS = 10
+
+
+def per_task_table(summaries: list[SolverSummary], partition: Mapping[str, Sequence[str]] | None = None) -> str:
+    """Success % per task and method, all seeds pooled; with many tasks, one row per task (grouped by
+    ``partition``'s groups where given, a Group column naming each)."""
     tasks = sorted({t for s in summaries for t in s.per_task})
-    lines = ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
+    if len(tasks) <= _TASK_COLUMNS:
+        lines = ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
+        for s in summaries:
+            lines.append(f"| `{s.label}` | " + " | ".join(f"{100 * s.per_task.get(t, math.nan):.0f}" for t in tasks) + " |")
+        return "\n".join(lines)
+    group_of = {t: g for g, members in (partition or {}).items() for t in members}
+    rank = {g: i for i, g in enumerate(partition or {})}
+    tasks.sort(key=lambda t: (rank.get(group_of.get(t, ""), len(rank)), t))
+    grouped = bool(group_of)
+    lines = ["| Task |" + (" Group |" if grouped else "") + "".join(f" `{s.label}` |" for s in summaries),
+             "|---|" + ("---|" if grouped else "") + "---:|" * len(summaries)]
+    for t in tasks:
+        cells = "".join(f" {100 * s.per_task[t]:.0f} |" if t in s.per_task else " - |" for s in summaries)
+        lines.append(f"| {t} |" + (f" {group_of.get(t, '-')} |" if grouped else "") + cells)
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ task groups
+@dataclasses.dataclass(frozen=True)
+class GroupSummary:
+    """One method's success by task group (e.g. MetaWorld's difficulty levels), and the two averages papers
+    report: over all episodes (every task weighs by its episodes) and over groups (Evo-1's "Average": every
+    group weighs the same, however many tasks it has). Rates 0..1; averages as (mean, std) over seeds."""
+
+    label: str
+    groups: dict[str, float]  #: group -> success over all its episodes, seeds pooled
+    episode_weighted: tuple[float, float]
+    group_mean: tuple[float, float]
+
+
+def group_summaries(records: Iterable[EpisodeRecord], summaries: list[SolverSummary],
+                    partition: Mapping[str, Sequence[str]]) -> list[GroupSummary]:
+    """Per method (in ``summaries``' order), success by the groups of ``partition`` that hold a task of the
+    records; tasks outside every group are left out of the group columns and the group mean."""
+    group_of = {t: g for g, members in partition.items() for t in members}
+    cells: dict[str, dict[tuple[int, str], list[bool]]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        cells[r.solver][(r.seed, group_of.get(r.task, ""))].append(r.success)
+    out = []
     for s in summaries:
-        lines.append(f"| `{s.label}` | " + " | ".join(f"{100 * s.per_task.get(t, math.nan):.0f}" for t in tasks) + " |")
+        by_cell = cells[s.solver]
+        names = [g for g in partition if any(g == key[1] for key in by_cell)]
+        seeds = sorted({seed for seed, _ in by_cell})
+        weighted = [float(np.mean([x for (sd, _), v in by_cell.items() if sd == seed for x in v])) for seed in seeds]
+        means = [float(np.mean([np.mean(by_cell[(seed, g)]) for g in names if by_cell.get((seed, g))])) for seed in seeds]
+        pooled = {g: float(np.mean([x for (_, gg), v in by_cell.items() if gg == g for x in v])) for g in names}
+        out.append(GroupSummary(s.label, pooled, _mean_std(weighted), _mean_std(means)))
+    return out
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    return (float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else math.nan)
+
+
+def group_table(rows: list[GroupSummary], partition: Mapping[str, Sequence[str]], tasks: Iterable[str]) -> str:
+    """The group table; '' unless the records' tasks span two groups and some group pools two of them."""
+    present = set(tasks)
+    names = [g for g in partition if any(t in present for t in partition[g])]
+    if len(names) < 2 or len(present) <= len(names):
+        return ""
+    counts = {g: sum(t in present for t in partition[g]) for g in names}
+
+    def avg(pair: tuple[float, float]) -> str:
+        mean, std = pair
+        return f"{100 * mean:.1f} ± {100 * std:.1f}" if math.isfinite(std) else f"{100 * mean:.1f}"
+
+    head = "".join(f" {g.replace('_', ' ')} ({counts[g]}) |" for g in names)
+    lines = ["| Method |" + head + " Average, episode-weighted | Average, mean of groups |",
+             "|---|" + "---:|" * (len(names) + 2)]
+    for r in rows:
+        cells = "".join(f" {100 * r.groups[g]:.1f} |" if g in r.groups else " - |" for g in names)
+        lines.append(f"| `{r.label}` |{cells} {avg(r.episode_weighted)} | {avg(r.group_mean)} |")
     return "\n".join(lines)
 
 

@@ -12,6 +12,8 @@ from probeflow_eval.aggregate import (
     baselines,
     euler_steps,
     family,
+    group_summaries,
+    group_table,
     markdown_table,
     offline_vs_closed_loop,
     per_task_table,
@@ -61,6 +63,7 @@ def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval
     title_arg = "" if title == "probeflow-eval report" else f" --title {shlex.quote(title)}"
     similarity = similarity_table(summaries)
     offline = _offline_section(summaries, fidelity) if fidelity is not None else []
+    partition = _partition(m0['config']['suite'])
     lines = [
         f"# {title}",
         "",
@@ -72,9 +75,10 @@ def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval
         "",
         markdown_table(summaries),
         "",
+        *_group_section(records, summaries, partition),
         "## Per task (success %, all seeds pooled)",
         "",
-        per_task_table(summaries),
+        per_task_table(summaries, partition),
         "",
         "## Against the best fixed step count",
         "",
@@ -103,6 +107,28 @@ def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval
     ]
     out.write_text("\n".join(lines))
     return out
+
+
+def _partition(suite: str) -> dict[str, list[str]]:
+    """The suite's task groups (MetaWorld's difficulty levels); none for a suite this install does not know."""
+    from probeflow_eval.envs import get_suite
+
+    try:
+        return get_suite(suite).partition()
+    except ValueError:
+        return {}
+
+
+def _group_section(records: list[EpisodeRecord], summaries: list[SolverSummary],
+                   partition: dict[str, list[str]]) -> list[str]:
+    table = group_table(group_summaries(records, summaries, partition), partition, {r.task for r in records})
+    if not table:
+        return []
+    return ["## By task group (success %)", "",
+            "Groups pool their tasks' episodes over all seeds. Two overall averages, as papers report them: "
+            "episode-weighted (every task weighs by its episodes; the table above) and the mean of the groups "
+            "(Evo-1's \"Average\": every group weighs the same however many tasks it holds), each as mean ± std "
+            "over seeds.", "", table, ""]
 
 
 def _offline_section(summaries: list[SolverSummary], fidelity: Path) -> list[str]:
@@ -268,6 +294,12 @@ def expert_table(data_dirs: list[Path]) -> str:
             ) if len(modes) > 1 else "-"
             scenes = len(set(demos.seed.tolist()))  # one seed per scene (a multimodal expert shows each in every mode)
             lines.append(f"| `{Path(root).name}` | `{style}` | {task} | {scenes} | {ok}/{n} ({100 * ok / n:.0f}%) | {per_mode} |")
+        for group, members in _partition(data.meta.get("suite", "")).items():
+            demos_in = [data.tasks[t] for t in members if t in data.tasks]
+            ok, n = sum(int(d.success.sum()) for d in demos_in), sum(len(d.success) for d in demos_in)
+            if n:
+                lines.append(f"| `{Path(root).name}` | `{style}` | **{group.replace('_', ' ')}** ({len(demos_in)} "
+                             f"tasks) | | {ok}/{n} ({100 * ok / n:.1f}%) | |")
         lines.append(f"| `{Path(root).name}` | `{style}` | **all** | | **{total_ok}/{total} ({100 * total_ok / max(total, 1):.1f}%)** | |")
     if made:
         lines += ["", "Collected with:", "", *made]

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 
-from probeflow_eval.aggregate import markdown_table, summarize, wilson
+from probeflow_eval.aggregate import group_summaries, group_table, markdown_table, per_task_table, summarize, wilson
 from probeflow_eval.run import EpisodeRecord
 
 
@@ -26,3 +29,40 @@ def test_success_is_mean_and_std_over_seeds_and_chunks_weigh_the_means():
 def test_one_seed_says_the_spread_is_not_measured():
     (s,) = summarize([record(0, 0, True), record(0, 1, False)])
     assert s.seeds == 1 and "| 50.0 ± n/a (1 seed) |" in markdown_table([s])
+
+
+def task_record(task: str, seed: int, episode: int, success: bool, solver: str = "euler:n=4") -> EpisodeRecord:
+    return dataclasses.replace(record(seed, episode, success, solver=solver), task=task)
+
+
+PARTITION = {"easy": ["e1", "e2", "e3"], "hard": ["h1"]}
+
+
+def test_group_averages_weigh_episodes_or_groups_and_say_which():
+    # seed 0: easy 3/3 tasks solved, hard 0/1 -> episode-weighted 3/4, mean of groups (1 + 0) / 2
+    # seed 1: easy 2/3, hard 1/1 -> 3/4 and (2/3 + 1) / 2
+    results = {0: {"e1": 1, "e2": 1, "e3": 1, "h1": 0}, 1: {"e1": 1, "e2": 0, "e3": 1, "h1": 1}}
+    records = [task_record(t, seed, 0, bool(ok)) for seed, row in results.items() for t, ok in row.items()]
+    summaries = summarize(records)
+    (g,) = group_summaries(records, summaries, PARTITION)
+    assert g.groups == pytest.approx({"easy": 5 / 6, "hard": 0.5})
+    assert g.episode_weighted == pytest.approx((0.75, 0.0))
+    assert g.group_mean[0] == pytest.approx((0.5 + 5 / 6) / 2)
+    assert g.group_mean[1] == pytest.approx(np.std([0.5, 5 / 6], ddof=1))
+    assert g.episode_weighted[0] == pytest.approx(summaries[0].success_mean)  # the main table's number
+    table = group_table([g], PARTITION, {r.task for r in records})
+    assert "| Method | easy (3) | hard (1) | Average, episode-weighted | Average, mean of groups |" in table
+    assert "| `euler:n=4` | 83.3 | 50.0 | 75.0 ± 0.0 | 66.7 ± 23.6 |" in table
+
+
+def test_no_group_table_for_tasks_of_one_group_and_many_tasks_turn_the_task_table():
+    records = [task_record(t, 0, 0, True) for t in ("e1", "e2")]
+    assert group_table(group_summaries(records, summarize(records), PARTITION), PARTITION, ["e1", "e2"]) == ""
+    one_each = [task_record(t, 0, 0, True) for t in ("e1", "h1")]  # a group per task: nothing to pool
+    assert group_table(group_summaries(one_each, summarize(one_each), PARTITION), PARTITION, ["e1", "h1"]) == ""
+    tasks = [f"t{i:02d}" for i in range(12)]
+    many = [task_record(t, 0, 0, i % 2 == 0, solver=s) for i, t in enumerate(tasks) for s in ("euler:n=1", "euler:n=2")]
+    table = per_task_table(summarize(many), {"even": tasks[::2], "odd": tasks[1::2]})
+    lines = table.splitlines()
+    assert lines[0] == "| Task | Group | `euler:n=1` | `euler:n=2` |" and len(lines) == 2 + 12
+    assert lines[2] == "| t00 | even | 100 | 100 |" and lines[-1] == "| t11 | odd | 0 | 0 |"  # grouped, in order

@@ -63,6 +63,11 @@ class Suite(abc.ABC):
         """Named task subsets (e.g. difficulty levels); none by default."""
         return {}
 
+    def partition(self) -> dict[str, list[str]]:
+        """Groups that split the suite's tasks, each task in exactly one, that reports break success down by
+        (MetaWorld's difficulty levels); none by default."""
+        return {}
+
     @abc.abstractmethod
     def instruction(self, task: str) -> str:
         """The natural-language instruction a language-conditioned policy gets for ``task``."""

@@ -137,6 +137,9 @@ class MetaWorldSuite(Suite):
     def groups(self) -> dict[str, list[str]]:
         return {"mt10": list(MT10), "mt50": self.tasks(), **{k: list(v) for k, v in DIFFICULTY.items()}}
 
+    def partition(self) -> dict[str, list[str]]:
+        return {k: list(v) for k, v in DIFFICULTY.items()}
+
     def instruction(self, task: str) -> str:
         self.check_task(task)
         return INSTRUCTIONS[task]

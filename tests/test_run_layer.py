@@ -102,6 +102,25 @@ def test_a_run_reproduces_from_its_manifest(checkpoint, tmp_path):
     assert res.exit_code == 2 and "leave out the run flags given beside it (episodes)" in res.stderr
 
 
+@pytest.mark.sim
+def test_an_archived_run_reads_the_same_and_is_never_written(checkpoint, tmp_path):
+    import gzip
+
+    from probeflow_eval.run.rundir import read_run
+
+    out = tmp_path / "run"
+    assert CliRunner().invoke(app, tiny(checkpoint, out, "--solver", "euler:n=2", "--solver", "euler:n=1")).exit_code == 0
+    _, before = read_run(out)
+    episodes = out / "episodes.jsonl"
+    (out / "episodes.jsonl.gz").write_bytes(gzip.compress(episodes.read_bytes()))
+    episodes.unlink()
+    _, after = read_run(out)
+    assert after == before and len(after) == 2
+    res = CliRunner().invoke(app, tiny(checkpoint, out, "--solver", "euler:n=2", "--solver", "euler:n=1"))
+    assert res.exit_code == 2 and "is an archived run" in res.stderr and "gunzip" in res.stderr
+    assert not episodes.exists()  # nothing appended beside the archive
+
+
 def test_config_json_round_trips():
     config = RunConfig.resolve(policy="metaworld_wall_multimodal", solvers=["euler:n=3", "probeflow:epsilon=0.002"],
                                episodes=3, seeds="1,2", n_action_steps=4)

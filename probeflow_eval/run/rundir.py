@@ -7,6 +7,8 @@ Layout::
     episodes.jsonl           one EpisodeRecord per line, appended and flushed as each episode ends
     episodes.rejected.jsonl  lines moved out of episodes.jsonl: {"line", "reason", "text"} (damaged or duplicate)
     summary.json             aggregates (``probeflow_eval.aggregate``), rewritten at the end of every run
+    episodes.jsonl.gz        instead of episodes.jsonl in an archived run (``gzip episodes.jsonl``; ~10x smaller,
+                             for committing large runs): read like it, never written (gunzip it to resume)
     .lock                    held (flock) by the run writing the directory; holds its pid
 
 Everything written is strict JSON (no NaN). Version-1 directories (before the format tag; solvers keyed by
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import gzip
 import json
 import os
 import platform
@@ -37,6 +40,7 @@ from probeflow_eval.run.records import EpisodeRecord, RecordKey
 FORMAT, VERSION = "probeflow-run", 2
 MANIFEST, EPISODES, REJECTED, SUMMARY, LOCK = (
     "manifest.json", "episodes.jsonl", "episodes.rejected.jsonl", "summary.json", ".lock")
+ARCHIVED = EPISODES + ".gz"
 
 
 class RunDirInUse(ValueError):
@@ -68,10 +72,11 @@ class Scan:
 def scan_episodes(path: Path) -> Scan:
     """Parse ``episodes.jsonl`` line by line; old records get canonical solver specs."""
     scan = Scan([], [], [])
-    if not path.exists():
+    archived = path.with_name(path.name + ".gz")
+    if not path.exists() and not archived.exists():
         return scan
     first_line: dict[RecordKey, int] = {}
-    data = path.read_bytes()
+    data = path.read_bytes() if path.exists() else gzip.decompress(archived.read_bytes())
     for number, raw in enumerate(data.split(b"\n"), start=1):
         text = raw.decode("utf-8", errors="replace")
         if not text.strip():
@@ -147,6 +152,9 @@ class RunDir:
             raise ValueError(f"cannot write the output directory {path}: {err.strerror or err}") from None
         try:
             _lock(path, lock_fd)
+            if (path / ARCHIVED).exists():
+                raise ValueError(f"{path} is an archived run ({ARCHIVED}, read-only); `gunzip {path / ARCHIVED}` "
+                                 "to resume it, or pass another --out")
             _check_or_write_manifest(path, config)
             records = _repair(path)
             labels = labels_of(read_manifest(path))

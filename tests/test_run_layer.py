@@ -121,6 +121,16 @@ def test_an_archived_run_reads_the_same_and_is_never_written(checkpoint, tmp_pat
     assert not episodes.exists()  # nothing appended beside the archive
 
 
+def test_the_reproducing_command_names_a_whole_selection_by_its_name():
+    for selection in ("all", "very_hard", "reach-v3,push-v3"):
+        config = RunConfig.resolve(tasks=selection, solvers=["euler:n=2"])
+        args = shlex.split(config.command("runs/x"))
+        assert args[args.index("--tasks") + 1] == selection
+        assert RunConfig.resolve(tasks=selection, solvers=["euler:n=2"]).tasks == config.tasks
+    shuffled = RunConfig.resolve(tasks="reach-wall-v3,reach-v3", solvers=["euler:n=2"])  # not a group's order
+    assert "--tasks reach-wall-v3,reach-v3" in shuffled.command("runs/x")
+
+
 def test_config_json_round_trips():
     config = RunConfig.resolve(policy="metaworld_wall_multimodal", solvers=["euler:n=3", "probeflow:epsilon=0.002"],
                                episodes=3, seeds="1,2", n_action_steps=4)

@@ -49,7 +49,8 @@ class RunConfig:
     suite: str = _field("metaworld_mt50", "--suite", "env suite")
     tasks: tuple[str, ...] = _field((), "--tasks", "comma-separated tasks or groups, or 'all' (default: the policy's "
                                     "tasks; all of the suite's for a language-conditioned policy)")
-    policy: str = _field("", "--policy", "a bundled policy name or a checkpoint directory (default: the suite's bundled policy)")
+    policy: str = _field("", "--policy", "a bundled policy name or a checkpoint directory (default: the first of "
+                         "the suite's bundled policies trained on every task asked for)")
     solvers: tuple[SolverChoice, ...] = _field((), "--solver", "solver spec, repeatable (default: the paper's set)")
     episodes: int = _field(10, "--episodes", "episodes per task per seed")
     seeds: tuple[int, ...] = _field((0, 1, 2, 3, 4), "--seeds", "comma-separated evaluation seeds")
@@ -79,10 +80,10 @@ class RunConfig:
         from probeflow_eval.policies import default_policy, describe_policy
 
         suite_obj = get_suite(suite)  # an unknown suite is named before anything else
-        policy = default_policy(suite) if policy is None else policy
-        policy_tasks = describe_policy(policy).tasks
         if isinstance(tasks, str):
             tasks = suite_obj.resolve(tasks)
+        policy = default_policy(suite, tasks or ()) if policy is None else policy  # the first that knows the tasks
+        policy_tasks = describe_policy(policy).tasks
         task_list = tuple(tasks) if tasks else tuple(policy_tasks) or tuple(suite_obj.tasks())  # any-task policy: all
         return cls(suite=suite, tasks=task_list, policy=str(policy), solvers=tuple(SolverChoice.parse(s) for s in solvers),
                    episodes=episodes, seeds=_seeds(seeds), device=device, videos=videos, n_action_steps=n_action_steps,
@@ -124,7 +125,9 @@ class RunConfig:
             value, flag = getattr(self, f.name), f.metadata["flag"]
             if f.name == "solvers":
                 args += [a for c in self.solvers for a in (flag, c.label)]
-            elif f.name in ("tasks", "seeds"):
+            elif f.name == "tasks":
+                args += [flag, _task_selection(self.suite, self.tasks)]
+            elif f.name == "seeds":
                 args += [flag, ",".join(map(str, value))]
             elif isinstance(value, bool):
                 args += [flag] if value else []
@@ -135,6 +138,17 @@ class RunConfig:
     def command(self, out: Any) -> str:
         """The ``probeflow-eval run`` command that reproduces this run into ``out``."""
         return " ".join(shlex.quote(a) for a in ["probeflow-eval", "run", *self.to_args(), "--out", str(out)])
+
+
+def _task_selection(suite: str, tasks: Sequence[str]) -> str:
+    """``--tasks`` for ``tasks``: 'all' or a group's name where it is exactly that (in its order), else the list."""
+    from probeflow_eval.envs import get_suite
+
+    suite_obj = get_suite(suite)
+    for name in ("all", *suite_obj.groups()):
+        if tuple(suite_obj.resolve(name)) == tuple(tasks):
+            return name
+    return ",".join(tasks)
 
 
 def flag_help(name: str) -> tuple[str, str]:

@@ -148,11 +148,33 @@ def test_a_policy_from_another_suite_is_refused_up_front(checkpoint, tmp_path):
 def test_each_suite_runs_its_own_bundled_policy_by_default(tmp_path):
     from probeflow_eval.policies import DEFAULT_POLICIES, bundled_policies, load_checkpoint
 
-    for suite, name in DEFAULT_POLICIES.items():  # every default is shipped and was trained on its suite
-        assert name in bundled_policies(), name
-        assert load_checkpoint(name)[2].dataset["suite"] == suite
+    for suite, names in DEFAULT_POLICIES.items():  # every default is shipped and was trained on its suite
+        for name in names:
+            assert name in bundled_policies(), name
+            assert load_checkpoint(name)[2].dataset["suite"] == suite
     res = CliRunner().invoke(app, ["run", "--suite", "libero_goal", "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "no bundled policy for suite 'libero_goal'" in res.stderr
+
+
+@pytest.mark.parametrize("tasks,policy", [
+    (None, "metaworld_wall_multimodal"),  # what `make run` runs: two tasks, minutes
+    ("reach-wall-v3", "metaworld_wall_multimodal"),
+    ("all", "metaworld_mt50_multimodal"),
+    ("easy", "metaworld_mt50_multimodal"),
+    ("reach-v3,reach-wall-v3", "metaworld_mt50_multimodal"),
+])
+def test_metaworld_runs_the_first_bundled_policy_that_knows_the_tasks(tasks, policy):
+    from probeflow_eval.run import RunConfig
+
+    config = RunConfig.resolve(tasks=tasks)
+    assert config.policy == policy and (tasks != "all" or len(config.tasks) == 50)
+
+
+def test_tasks_no_bundled_policy_knows_are_refused_naming_what_is_missing(tmp_path):
+    task = "pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate"
+    res = CliRunner().invoke(app, ["run", "--suite", "libero_spatial", "--tasks", "all", "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and f"'libero_spatial_rim' lacks {task}" in res.stderr
+    assert not (tmp_path / "r").exists()
 
 
 def test_sweep_writes_a_normal_run_directory(checkpoint, tmp_path):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -211,21 +212,32 @@ def bundled_policies() -> Registry[Path]:
     return registry
 
 
-#: The bundled policy ``probeflow-eval run --suite S`` uses when no ``--policy`` is given.
-DEFAULT_POLICIES: dict[str, str] = {
-    "metaworld_mt50": "metaworld_wall_multimodal",
-    "libero_object": "libero_object_scripted",
-    "libero_spatial": "libero_spatial_rim",
+#: The bundled policies ``probeflow-eval run --suite S`` picks from when no ``--policy`` is given, in order of
+#: preference: the first that was trained on every task asked for. ``metaworld_mt50`` with no ``--tasks`` runs
+#: the two-task wall policy (``make run``: minutes); ``--tasks all``, ``easy``, ``mt10``... the 50-task one.
+DEFAULT_POLICIES: dict[str, tuple[str, ...]] = {
+    "metaworld_mt50": ("metaworld_wall_multimodal", "metaworld_mt50_multimodal"),
+    "libero_object": ("libero_object_scripted",),
+    "libero_spatial": ("libero_spatial_rim",),
 }
 
 
-def default_policy(suite: str) -> str:
-    """The bundled policy a suite runs by default; ValueError when it has none."""
-    name = DEFAULT_POLICIES.get(suite)
-    if name is None:
+def default_policy(suite: str, tasks: Sequence[str] = ()) -> str:
+    """The bundled policy a suite runs by default for ``tasks`` (none: the suite's first); ValueError when no
+    bundled policy of the suite was trained on all of them, naming the closest."""
+    names = DEFAULT_POLICIES.get(suite)
+    if names is None:
         raise ValueError(f"no bundled policy for suite {suite!r} (suites with one: {', '.join(DEFAULT_POLICIES)}); "
                          "pass --policy with a checkpoint directory")
-    return name
+    if not tasks:
+        return names[0]
+    missing = {name: [t for t in tasks if t not in read_policy_config(name).tasks] for name in names}
+    for name in names:
+        if not missing[name]:
+            return name
+    best = min(names, key=lambda n: len(missing[n]))
+    raise ValueError(f"no bundled {suite} policy was trained on every task asked for: {best!r} lacks "
+                     f"{', '.join(missing[best])}; pass --policy with a checkpoint directory")
 
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:

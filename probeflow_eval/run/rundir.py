@@ -7,7 +7,7 @@ Layout::
     episodes.jsonl           one EpisodeRecord per line, appended and flushed as each episode ends
     episodes.rejected.jsonl  lines moved out of episodes.jsonl: {"line", "reason", "text"} (damaged or duplicate)
     summary.json             aggregates (``probeflow_eval.aggregate``), rewritten at the end of every run
-    episodes.jsonl.gz        instead of episodes.jsonl in an archived run (``gzip episodes.jsonl``; ~10x smaller,
+    episodes.jsonl.gz        instead of episodes.jsonl in an archived run (``gzip episodes.jsonl``; ~6x smaller,
                              for committing large runs): read like it, never written (gunzip it to resume)
     .lock                    held (flock) by the run writing the directory; holds its pid
 

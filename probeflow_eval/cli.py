@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import errno
+import functools
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -17,12 +22,55 @@ app = typer.Typer(
 )
 
 
+#: Exit codes, the same for every command (README "Exit codes").
+EXIT_OK, EXIT_FAULT, EXIT_REFUSED = 0, 1, 2
+#: OSErrors that mean the user named a path that cannot be used (refused), not a machine fault mid-work.
+_BAD_PATH = {errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EACCES, errno.EPERM, errno.ELOOP, errno.EROFS,
+             errno.ENAMETOOLONG}
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err)
+    if isinstance(err, OSError) and err.strerror and err.filename is not None:
+        text = f"{err.filename}: {err.strerror}"
+    return " ".join(text.split())
+
+
+def boundary(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """The one error boundary of every command: the project's errors and OSError become one line on stderr.
+
+    Bad input (ValueError, a missing file, a missing optional dependency, a path that cannot be used) exits 2;
+    a machine fault during the work (a full disk, an I/O error) or a diverged training exits 1. A bug still
+    shows its traceback, so it can be reported.
+    """
+    from probeflow_eval.envs import MissingDependencyError
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except (ValueError, MissingDependencyError, OSError, FloatingPointError) as err:
+            typer.echo(f"error: {_one_line(err)}", err=True)
+            raise typer.Exit(_exit_code(err)) from None
+
+    return wrapper
+
+
+def _exit_code(err: BaseException) -> int:
+    if isinstance(err, (FileNotFoundError, PermissionError, NotADirectoryError, IsADirectoryError)):
+        return EXIT_REFUSED
+    if isinstance(err, OSError):
+        return EXIT_REFUSED if err.errno in _BAD_PATH else EXIT_FAULT
+    return EXIT_FAULT if isinstance(err, FloatingPointError) else EXIT_REFUSED
+
+
 @app.callback()
 def _root() -> None:
     """Pick the flow solver for your policy: success rate and latency, measured."""
 
 
 @app.command("solvers")
+@boundary
 def solvers_command() -> None:
     """List the registered solvers with their options and defaults (spec: NAME[:key=value,...])."""
     from probeflow_eval.solvers import SOLVERS
@@ -40,6 +88,7 @@ def solvers_command() -> None:
 
 
 @app.command("train")
+@boundary
 def train_command(
     data: Path = typer.Option(..., "--data", help="demonstration dataset directory (from `probeflow-eval collect`)"),
     out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
@@ -72,30 +121,23 @@ def train_command(
         blocks=blocks, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps,
         grad_clip=grad_clip, t_sampling=t_sampling, use_task_id=use_task_id, device=device,
     )
-    try:
-        if threads < 1:
-            raise ValueError(f"--threads must be >= 1, got {threads}")
-        import torch
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    import torch
 
-        from probeflow_eval.policies import TrainConfig, set_single_thread, train_policy
+    from probeflow_eval.policies import TrainConfig, set_single_thread, train_policy
 
-        if threads == 1:
-            set_single_thread()
-        else:
-            torch.set_num_threads(threads)
-        task_list = None if tasks is None else tuple(t.strip() for t in tasks.split(","))
-        if task_list is not None and not all(task_list):
-            raise ValueError(f"--tasks must be comma-separated task names, got {tasks!r}")
-        keys = None if state_keys is None else tuple(k.strip() for k in state_keys.split(","))
-        config = TrainConfig(tasks=task_list, state_keys=keys, progress=progress,
-                             **{k: v for k, v in options.items() if v is not None})
-        path = train_policy(data, out, config, overwrite=overwrite)
-    except (ValueError, FileNotFoundError) as err:
-        typer.echo(f"error: {' '.join(str(err).split())}", err=True)
-        raise typer.Exit(2) from None
-    except FloatingPointError as err:  # diverged: not bad input, but still one line
-        typer.echo(f"error: {err}", err=True)
-        raise typer.Exit(1) from None
+    if threads == 1:
+        set_single_thread()
+    else:
+        torch.set_num_threads(threads)
+    task_list = None if tasks is None else tuple(t.strip() for t in tasks.split(","))
+    if task_list is not None and not all(task_list):
+        raise ValueError(f"--tasks must be comma-separated task names, got {tasks!r}")
+    keys = None if state_keys is None else tuple(k.strip() for k in state_keys.split(","))
+    config = TrainConfig(tasks=task_list, state_keys=keys, progress=progress,
+                         **{k: v for k, v in options.items() if v is not None})
+    path = train_policy(data, out, config, overwrite=overwrite)
     import json
 
     summary = json.loads((path / "config.json").read_text())["training"]
@@ -103,12 +145,6 @@ def train_command(
         f"saved {path}: train loss {summary['initial_train_loss']:.4f} -> {summary['final_train_loss']:.4f} "
         f"({summary['steps_per_s']} steps/s, {summary['examples']} examples)"
     )
-
-
-def _fail(err: Exception) -> typer.Exit:
-    """Bad input: one clear line on stderr, exit code 2, no traceback."""
-    typer.echo(f"error: {' '.join(str(err).split())}", err=True)
-    return typer.Exit(2)
 
 
 def _split(value: str, what: str) -> tuple[str, ...]:
@@ -119,6 +155,7 @@ def _split(value: str, what: str) -> tuple[str, ...]:
 
 
 @app.command("collect")
+@boundary
 def collect_command(
     suite: str = typer.Option("metaworld_mt50", "--suite", help="env suite"),
     tasks: str = typer.Option(..., "--tasks", help="comma-separated tasks or groups, or 'all'"),
@@ -135,17 +172,14 @@ def collect_command(
     """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json)."""
     import shlex
 
-    try:
-        from probeflow_eval.collect import CollectConfig, collect
-        from probeflow_eval.envs import resolve_tasks
+    from probeflow_eval.collect import CollectConfig, collect
+    from probeflow_eval.envs import resolve_tasks
 
-        config = CollectConfig(suite, tuple(resolve_tasks(suite, tasks)), episodes, style, seed, max_steps, first_scene)
-        command = " ".join(shlex.quote(str(a)) for a in (
-            "probeflow-eval", "collect", "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--style", style,
-            "--seed", seed, "--max-steps", max_steps, "--first-scene", first_scene, "--out", out))
-        rates = collect(config, out, command=command, workers=workers)
-    except (ValueError, FileNotFoundError) as err:
-        raise _fail(err) from None
+    config = CollectConfig(suite, tuple(resolve_tasks(suite, tasks)), episodes, style, seed, max_steps, first_scene)
+    command = " ".join(shlex.quote(str(a)) for a in (
+        "probeflow-eval", "collect", "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--style", style,
+        "--seed", seed, "--max-steps", max_steps, "--first-scene", first_scene, "--out", out))
+    rates = collect(config, out, command=command, workers=workers)
     Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
 
 
@@ -154,6 +188,7 @@ app.add_typer(report_app, name="report")
 
 
 @report_app.command("markdown")
+@boundary
 def report_markdown_command(
     runs: list[Path] = typer.Argument(..., help="run directories written by `probeflow-eval run`"),
     out: Path = typer.Option(Path("report.md"), "--out", help="markdown file; PNG plots are written beside it"),
@@ -162,27 +197,22 @@ def report_markdown_command(
                                          "offline chunk error next to closed-loop success, with the rank correlation"),
 ) -> None:
     """Paper-style tables (and plots, with the `plots` extra) from stored results only."""
-    try:
-        from probeflow_eval.report import write_markdown
+    from probeflow_eval.report import write_markdown
 
-        path = write_markdown(list(runs), out, title=title, fidelity=fidelity)
-    except (ValueError, FileNotFoundError) as err:
-        raise _fail(err) from None
+    path = write_markdown(list(runs), out, title=title, fidelity=fidelity)
     typer.echo(f"wrote {path}")
 
 
 @report_app.command("experts")
+@boundary
 def report_experts_command(
     data: list[Path] = typer.Argument(..., help="demonstration dataset directories written by `probeflow-eval collect`"),
     out: Path | None = typer.Option(None, "--out", help="markdown file to write (default: print)"),
 ) -> None:
     """Expert success per task, and per mode for multimodal styles, from stored demonstrations."""
-    try:
-        from probeflow_eval.report import expert_table
+    from probeflow_eval.report import expert_table
 
-        table = expert_table(list(data))
-    except (ValueError, FileNotFoundError) as err:
-        raise _fail(err) from None
+    table = expert_table(list(data))
     if out is None:
         typer.echo(table)
         return
@@ -193,18 +223,16 @@ def report_experts_command(
 
 
 @app.command("export")
+@boundary
 def export_command(
     policy: str = typer.Option(..., "--policy", help="checkpoint directory or bundled name"),
     out: Path = typer.Option(..., "--out", help="directory to write (e.g. policies/<name> to bundle it)"),
     dtype: str = typer.Option("float16", "--dtype", help="storage dtype of the weights: float32, float16, bfloat16"),
 ) -> None:
     """Copy a checkpoint with its weights stored in a smaller dtype (bundled policies use float16)."""
-    try:
-        from probeflow_eval.policies import export_policy
+    from probeflow_eval.policies import export_policy
 
-        path = export_policy(policy, out, weights_dtype=dtype)
-    except (ValueError, FileNotFoundError) as err:
-        raise _fail(err) from None
+    path = export_policy(policy, out, weights_dtype=dtype)
     size = sum(f.stat().st_size for f in path.iterdir()) / 1e6
     Console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
@@ -222,6 +250,7 @@ _BACKEND = typer.Option("local", "--backend", help="local (worker processes) or 
 
 
 @app.command("run")
+@boundary
 def run_command(
     suite: str = _run_option("suite", "metaworld_mt50"),
     tasks: str | None = _run_option("tasks"),
@@ -252,6 +281,7 @@ SWEEPS = {"epsilon": "epsilon", "probe-dt": "probe_dt"}
 
 
 @app.command("sweep")
+@boundary
 def sweep_command(
     parameter: str = typer.Argument(..., help=f"what to sweep: {', '.join(SWEEPS)}"),
     values: str = typer.Option(..., "--values", help="comma-separated values, e.g. 0.001,0.002,0.004,0.008"),
@@ -269,10 +299,7 @@ def sweep_command(
     out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
 ) -> None:
     """Sweep one ProbeFlow option (the paper's Tables III/IV and Fig. 4) into a normal run directory."""
-    try:
-        specs = _sweep_specs(parameter, values, base)
-    except ValueError as err:
-        raise _fail(err) from None
+    specs = _sweep_specs(parameter, values, base)
     options = dict(suite=suite, tasks=tasks, policy=policy, solvers=specs, episodes=episodes, seeds=seeds,
                    max_steps=max_steps, n_action_steps=n_action_steps, device=device)
     _execute(options, out or Path(f"runs/sweep_{parameter}"), workers, backend)
@@ -321,18 +348,15 @@ def _config_from_manifest(path: Path, options: dict[str, object]) -> object:
 def _execute(options: dict[str, object], out: Path, workers: int, backend: str, manifest: Path | None = None) -> None:
     """Resolve everything, then evaluate; bad input is one stderr line and exit 2, with nothing written."""
     from probeflow_eval.aggregate import markdown_table, per_task_table
-    from probeflow_eval.envs import MissingDependencyError
     from probeflow_eval.run import DEFAULT_SOLVERS, RunConfig, RunInterrupted, evaluate, make_backend
 
+    if manifest is not None:
+        config = _config_from_manifest(manifest, options)
+    else:
+        config = RunConfig.resolve(**{**options, "solvers": options["solvers"] or DEFAULT_SOLVERS})
+    make_backend(backend, workers)  # refused here, before the run directory exists
     try:
-        if manifest is not None:
-            config = _config_from_manifest(manifest, options)
-        else:
-            config = RunConfig.resolve(**{**options, "solvers": options["solvers"] or DEFAULT_SOLVERS})
-        make_backend(backend, workers)  # refused here, before the run directory exists
         summaries = evaluate(config, out, workers=workers, backend=backend)
-    except (ValueError, FileNotFoundError, PermissionError, MissingDependencyError) as err:
-        raise _fail(err) from None
     except RunInterrupted as stop:
         typer.echo(f"{stop}; resume with: {config.command(out)}", err=True)
         raise typer.Exit(stop.exit_code) from None
@@ -340,6 +364,7 @@ def _execute(options: dict[str, object], out: Path, workers: int, backend: str, 
 
 
 @app.command("fidelity")
+@boundary
 def fidelity_command(
     run: Path = typer.Argument(..., help="a run directory made with `probeflow-eval run --record-chunks`"),
     solver: list[str] = typer.Option(None, "--solver", help="solver spec to replay, repeatable (default: the run's own)"),
@@ -354,12 +379,9 @@ def fidelity_command(
     from probeflow_eval._json import dumps
     from probeflow_eval.fidelity import fidelity, labels_for, markdown, plot, to_json
 
-    try:
-        specs = list(solver or ()) or list(labels_for(run).values())
-        result = fidelity(run, specs, reference=reference, tolerance=tolerance, max_chunks=max_chunks,
-                          seeds=None if seeds is None else _ints(seeds, "--seeds"), source_solver=recorded_under)
-    except (ValueError, FileNotFoundError) as err:
-        raise _fail(err) from None
+    specs = list(solver or ()) or list(labels_for(run).values())
+    result = fidelity(run, specs, reference=reference, tolerance=tolerance, max_chunks=max_chunks,
+                      seeds=None if seeds is None else _ints(seeds, "--seeds"), source_solver=recorded_under)
     text = markdown(result)
     if out is None:
         typer.echo(text)
@@ -376,6 +398,7 @@ def fidelity_command(
 
 
 @app.command("calibrate")
+@boundary
 def calibrate_command(
     run: Path = typer.Argument(..., help="a run directory made with `probeflow-eval run --record-chunks`"),
     family: str = typer.Option(..., "--family", help="euler, probeflow or probe_table"),
@@ -391,13 +414,10 @@ def calibrate_command(
     """Pick a schedule's setting on recorded chunks of some seeds, check it on the others; the last line is the spec."""
     from probeflow_eval.calibrate import calibrate, markdown
 
-    try:
-        result = calibrate(run, family, tolerance=tolerance, nfe_budget=nfe_budget, statistic=statistic, base=base,
-                           fit_seeds=_ints(fit_seeds, "--fit-seeds") if fit_seeds else None,
-                           test_seeds=_ints(test_seeds, "--test-seeds") if test_seeds else None,
-                           reference=reference, source_solver=recorded_under)
-    except (ValueError, FileNotFoundError) as err:
-        raise _fail(err) from None
+    result = calibrate(run, family, tolerance=tolerance, nfe_budget=nfe_budget, statistic=statistic, base=base,
+                       fit_seeds=_ints(fit_seeds, "--fit-seeds") if fit_seeds else None,
+                       test_seeds=_ints(test_seeds, "--test-seeds") if test_seeds else None,
+                       reference=reference, source_solver=recorded_under)
     typer.echo(markdown(result) + "\n\n" + result.chosen.spec)
 
 

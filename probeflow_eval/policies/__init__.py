@@ -54,7 +54,15 @@ from probeflow_eval.policies.checkpoint import (
     read_policy_config,
     save_policy,
 )
-from probeflow_eval.policies.sources import POLICY_SOURCES, PolicyInfo, PolicySource, describe_policy, load_policy
+from probeflow_eval.policies.sources import (
+    POLICY_SOURCES,
+    PolicyInfo,
+    PolicySource,
+    check_pin,
+    describe_policy,
+    load_policy,
+    pin_policy,
+)
 from probeflow_eval.policies.flow_policy import ChunkStats, FlowPolicy
 from probeflow_eval.policies.models import (
     ARCHITECTURES,
@@ -96,6 +104,7 @@ __all__ = [
     "StateEncoder",
     "TrainConfig",
     "build_model",
+    "check_pin",
     "DEFAULT_POLICIES",
     "bundled_policies",
     "check_device",
@@ -106,6 +115,7 @@ __all__ = [
     "count_params",
     "load_checkpoint",
     "load_policy",
+    "pin_policy",
     "policies_dir",
     "read_policy_config",
     "register_architecture",

@@ -199,6 +199,13 @@ class LeRobotSource:
         check_flow_matching(ref, config)
         return config, _read_json(ref, "policy_preprocessor.json", required=False)
 
+    def files(self, ref: str) -> tuple[Path, list[Path]] | None:
+        """A local save_pretrained folder: its JSON configs and safetensors; a hub id: not located (None)."""
+        folder = Path(ref).expanduser()
+        if not folder.is_dir():
+            return None
+        return folder, sorted(p for p in folder.iterdir() if p.is_file() and p.suffix in (".json", ".safetensors"))
+
     def describe(self, ref: str) -> PolicyInfo:
         from probeflow_eval.envs import SUITES
 

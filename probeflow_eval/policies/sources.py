@@ -11,6 +11,7 @@ A new source is a :class:`PolicySource` instance registered with ``POLICY_SOURCE
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -39,6 +40,10 @@ class PolicyInfo:
 
 class PolicySource(Protocol):
     def describe(self, ref: str) -> PolicyInfo: ...
+
+    def files(self, ref: str) -> tuple[Path, list[Path]] | None:
+        """The folder the policy loads from and the files that decide what it computes (weights, configs,
+        processors), for :func:`pin_policy`; None when they cannot be located (a hub id not on this disk)."""
 
     def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None) -> Any:
         """``suite``: the suite it will be fed (a source whose observation mapping is per suite needs it)."""
@@ -71,8 +76,61 @@ def load_policy(spec: str | Path, solver: Any = "euler:n=10", device: str = "cpu
     return POLICY_SOURCES.get(source).load(ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite)
 
 
+def pin_policy(spec: str | Path) -> dict[str, Any]:
+    """What a run is pinned to: ``{"spec", "location", "sha256"}``.
+
+    ``location`` is the policy spec with its folder made absolute (what fidelity, calibration and resumes
+    load, from any working directory); ``sha256`` hashes the names and bytes of the files that decide what the
+    policy computes, so a checkpoint retrained in place is told apart. Both are None where the files cannot
+    be located.
+    """
+    source, ref = split_spec(spec)
+    found = POLICY_SOURCES.get(source).files(ref)
+    if found is None:
+        return {"spec": str(spec), "location": None, "sha256": None}
+    folder, files = found
+    digest = hashlib.sha256()
+    for path in sorted(files):
+        digest.update(f"{path.relative_to(folder)}\0{path.stat().st_size}\0".encode())
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    location = str(folder.resolve()) if source == NATIVE else f"{source}:{folder.resolve()}"
+    return {"spec": str(spec), "location": location, "sha256": digest.hexdigest()}
+
+
+def check_pin(pin: dict[str, Any], now: dict[str, Any] | None = None, *, what: str = "this run") -> str:
+    """The spec to load for a stored pin; ValueError when the checkpoint it names has changed or gone.
+
+    ``now``: the pin of the policy a resuming command names (refused when it is another checkpoint).
+    """
+    if not isinstance(pin, dict) or not isinstance(pin.get("spec"), str):
+        raise ValueError(f"{what}: the manifest's policy_pin is not an object with a spec, got {pin!r}")
+    if pin.get("location") is None:
+        return pin["spec"]
+    try:
+        current = pin_policy(pin["location"])
+    except (FileNotFoundError, ValueError) as err:
+        raise ValueError(f"{what} was made with the checkpoint at {pin['location']}, which cannot be read now "
+                         f"({' '.join(str(err).split())})") from None
+    if current["sha256"] != pin["sha256"]:
+        raise ValueError(f"the checkpoint at {pin['location']} changed since {what} was made (sha256 "
+                         f"{pin['sha256'][:12]} then, {current['sha256'][:12]} now); its results would mix two "
+                         "policies: restore it, or run into another --out")
+    if now is not None and now.get("location") != pin["location"]:
+        raise ValueError(f"{what} was made with the checkpoint at {pin['location']}, but --policy {now['spec']} "
+                         f"is {now.get('location')}; run into another --out")
+    return pin["location"]
+
+
 class CheckpointSource:
     """This project's checkpoints: a directory with config.json + model.safetensors, or a bundled name."""
+
+    def files(self, ref: str) -> tuple[Path, list[Path]]:
+        from probeflow_eval.policies.checkpoint import CONFIG, WEIGHTS, resolve_checkpoint
+
+        folder = resolve_checkpoint(ref)
+        return folder, [folder / CONFIG, folder / WEIGHTS]
 
     def describe(self, ref: str) -> PolicyInfo:
         from probeflow_eval.policies.checkpoint import read_policy_config
@@ -102,6 +160,9 @@ class LazySource:
 
     def describe(self, ref: str) -> PolicyInfo:
         return self._source().describe(ref)
+
+    def files(self, ref: str) -> tuple[Path, list[Path]] | None:
+        return self._source().files(ref)
 
     def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None) -> Any:
         return self._source().load(ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite)

@@ -3,7 +3,8 @@
 Layout::
 
     manifest.json            {"format": "probeflow-run", "version": 2, "config": {...}, "solvers": [{"spec", "label"}],
-                              "versions", "git_revision", "hardware", "torch_threads", "command", "created"}
+                              "policy_pin": {"spec", "location", "sha256"}, "versions", "git_revision",
+                              "hardware", "torch_threads", "command", "created"}
     episodes.jsonl           one EpisodeRecord per line, appended and flushed as each episode ends
     episodes.rejected.jsonl  lines moved out of episodes.jsonl: {"line", "reason", "text"} (damaged or duplicate)
     summary.json             aggregates (``probeflow_eval.aggregate``), rewritten at the end of every run
@@ -107,11 +108,29 @@ def read_manifest(run: Path) -> dict[str, Any]:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{path} is not valid JSON: {err}") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{path} is not a run manifest: expected a JSON object, got {type(manifest).__name__}")
     version = manifest.get("version", 1)
-    if manifest.get("format", FORMAT) != FORMAT or not isinstance(version, int) or version > VERSION:
+    if (manifest.get("format", FORMAT) != FORMAT or isinstance(version, bool) or not isinstance(version, int)
+            or not 1 <= version <= VERSION):
         raise ValueError(f"{path} is a {manifest.get('format')!r} version {version!r} manifest; this probeflow-eval "
-                         f"reads {FORMAT!r} up to version {VERSION}")
+                         f"reads {FORMAT!r} versions 1 to {VERSION}")
+    config = manifest.get("config")
+    if not isinstance(config, dict) or not isinstance(config.get("solvers"), list) or not config["solvers"]:
+        raise ValueError(f"{path} is not a run manifest: its 'config' must be an object listing the run's solvers")
+    if "policy_pin" in manifest and not isinstance(manifest["policy_pin"], dict):
+        raise ValueError(f"{path}: 'policy_pin' must be an object, got {manifest['policy_pin']!r}")
     return manifest
+
+
+def pinned_policy(manifest: dict[str, Any], run: Path) -> str:
+    """The policy spec a run's records came from, to load from any working directory; ValueError when the
+    checkpoint changed since (runs made before pins existed give their stored ``--policy`` as it was)."""
+    from probeflow_eval.policies import check_pin
+
+    if "policy_pin" not in manifest:
+        return str(manifest["config"]["policy"])
+    return check_pin(manifest["policy_pin"], what=f"the run in {run}")
 
 
 def labels_of(manifest: dict[str, Any]) -> dict[str, str]:
@@ -201,15 +220,21 @@ def _lock(path: Path, fd: int) -> None:
 
 
 def _check_or_write_manifest(path: Path, config: RunConfig) -> None:
+    from probeflow_eval.policies import check_pin, pin_policy
+
+    pin = pin_policy(config.policy)
     if (path / MANIFEST).exists():
-        old = canonical_identity(read_manifest(path).get("config") or {})
+        stored = read_manifest(path)
+        old = canonical_identity(stored["config"])
         new = config.identity()
         if old != new:
             diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise ValueError(f"{path} holds a run with a different config (differs in: {', '.join(diff)}); use another --out")
+        if "policy_pin" in stored:
+            check_pin(stored["policy_pin"], now=pin, what=f"the run in {path}")
         return
     manifest = {
-        "format": FORMAT, "version": VERSION, "config": config.to_json(),
+        "format": FORMAT, "version": VERSION, "config": config.to_json(), "policy_pin": pin,
         "solvers": [{"spec": c.spec, "label": c.label} for c in config.solvers],
         **_provenance(), "command": config.command(path),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -1,7 +1,8 @@
 """Every statistic a report shows, computed from typed episode records; reports only format these.
 
 Success is the mean +- std over seeds of each seed's success rate (pooling its tasks and episodes), with a
-Wilson 95% interval on all episodes pooled. Steps, NFE, calls and latencies are per-chunk means over every
+Wilson 95% interval on all episodes pooled. Records of machine errors (``probeflow_eval.errors``) are no
+outcomes: every statistic leaves them out, and a summary only counts them. Steps, NFE, calls and latencies are per-chunk means over every
 chunk of every episode (episodes weigh by their chunk count); latency percentiles are over episodes' means.
 """
 
@@ -23,8 +24,8 @@ if TYPE_CHECKING:  # records are duck-typed here, so aggregation never imports t
 class SolverSummary:
     solver: str  #: canonical spec
     label: str  #: the spelling the run's user gave (what tables show)
-    episodes: int
-    errors: int
+    episodes: int  #: episodes with an outcome (success or failure)
+    errors: int  #: episodes a machine error stopped: in no rate, rerun on resume
     success_mean: float  #: mean over seeds of the per-seed success rate (0..1)
     success_std: float  #: std over seeds (ddof=1; 0 with one seed)
     success_ci95: tuple[float, float]  #: Wilson interval on all episodes pooled
@@ -57,32 +58,42 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def is_outcome(record: EpisodeRecord) -> bool:
+    """A success or a failure of the policy; False for a machine error (no outcome)."""
+    return getattr(record, "error", None) is None
+
+
 def summarize(records: Iterable[EpisodeRecord], labels: Mapping[str, str] | None = None,
               order: Sequence[str] = ()) -> list[SolverSummary]:
     """One summary per solver, in ``order`` (canonical specs) first, then in order of first appearance."""
     by_solver: dict[str, list[EpisodeRecord]] = defaultdict(list)
+    errors: Counter[str] = Counter()
     for r in records:
-        by_solver[r.solver].append(r)
+        by_solver.setdefault(r.solver, [])  # a solver whose every episode errored still gets its row
+        if is_outcome(r):
+            by_solver[r.solver].append(r)
+        else:
+            errors[r.solver] += 1
     rank = {s: i for i, s in enumerate(order)}
     solvers = sorted(by_solver, key=lambda s: rank.get(s, len(rank)))
-    return [_summary(s, (labels or {}).get(s, s), by_solver[s]) for s in solvers]
+    return [_summary(s, (labels or {}).get(s, s), by_solver[s], errors[s]) for s in solvers]
 
 
-def _summary(solver: str, label: str, recs: list[EpisodeRecord]) -> SolverSummary:
+def _summary(solver: str, label: str, recs: list[EpisodeRecord], errors: int = 0) -> SolverSummary:
     by_seed: dict[int, list[bool]] = defaultdict(list)
     by_task: dict[str, list[bool]] = defaultdict(list)
     for r in recs:
         by_seed[r.seed].append(r.success)
         by_task[r.task].append(r.success)
-    rates = [float(np.mean(v)) for _, v in sorted(by_seed.items())]
+    rates = [float(np.mean(v)) for _, v in sorted(by_seed.items())] or [math.nan]
     solver_ms = _finite(r.solver_ms for r in recs)
     total_ms = _finite(r.total_ms for r in recs)
     sims = sorted(_finite(x for r in recs for x in r.chunk_similarity))
     steps = [n for r in recs for n in r.chunk_steps]
     return SolverSummary(
-        solver=solver, label=label, episodes=len(recs), errors=sum(r.error is not None for r in recs),
+        solver=solver, label=label, episodes=len(recs), errors=errors,
         success_mean=float(np.mean(rates)), success_std=float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
-        success_ci95=wilson(sum(r.success for r in recs), len(recs)), seeds=len(rates),
+        success_ci95=wilson(sum(r.success for r in recs), len(recs)), seeds=len(by_seed),
         chunks=sum(r.chunks for r in recs),
         steps=_weighted(recs, "steps"), nfe=_weighted(recs, "nfe"), calls=_weighted(recs, "calls"),
         encoder_ms=_weighted(recs, "encoder_ms"), solver_ms=_weighted(recs, "solver_ms"),
@@ -91,7 +102,7 @@ def _summary(solver: str, label: str, recs: list[EpisodeRecord]) -> SolverSummar
         total_ms_p50=_pct(total_ms, 50), total_ms_p95=_pct(total_ms, 95),
         similarity_p5=_quantile(sims, 0.05), similarity_p50=_quantile(sims, 0.5), similarity_p95=_quantile(sims, 0.95),
         probed_chunks=len(sims),
-        step_share={n: c / len(steps) for n, c in sorted(Counter(steps).items())},
+        step_share={n: c / len(steps) for n, c in sorted(Counter(steps).items())} if steps else {},
         per_task={t: float(np.mean(v)) for t, v in sorted(by_task.items())},
     )
 
@@ -120,10 +131,11 @@ def _quantile(ordered: list[float], p: float) -> float:
 def markdown_table(summaries: list[SolverSummary]) -> str:
     """The paper's Table I layout plus NFE, sequential calls (where recorded) and the pooled 95% interval."""
     calls = any(math.isfinite(s.calls) for s in summaries)
+    errors = any(s.errors for s in summaries)  # the column appears only when a machine error was recorded
     lines = [
         "| Method | Avg steps | NFE |" + (" Calls |" if calls else "") + " Encoder ms | Solver ms | Total ms "
-        "| Success % (mean ± std over seeds) | 95% CI |",
-        "|---|---:|---:|" + ("---:|" if calls else "") + "---:|---:|---:|---:|---:|",
+        "| Success % (mean ± std over seeds) | 95% CI |" + (" Errors (not counted) |" if errors else ""),
+        "|---|---:|---:|" + ("---:|" if calls else "") + "---:|---:|---:|---:|---:|" + ("---:|" if errors else ""),
     ]
     for s in summaries:
         lo, hi = s.success_ci95
@@ -131,6 +143,7 @@ def markdown_table(summaries: list[SolverSummary]) -> str:
             f"| `{s.label}` | {s.steps:.1f} | {s.nfe:.1f} |" + (f" {_or_dash(s.calls)} |" if calls else "")
             + f" {s.encoder_ms:.2f} | {s.solver_ms:.2f} | {s.total_ms:.2f} "
             f"| {100 * s.success_mean:.1f} ± {_std(s)} | {100 * lo:.0f}–{100 * hi:.0f} |"
+            + (f" {s.errors} |" if errors else "")
         )
     return "\n".join(lines)
 
@@ -184,7 +197,7 @@ def group_summaries(records: Iterable[EpisodeRecord], summaries: list[SolverSumm
     records; tasks outside every group are left out of the group columns and the group mean."""
     group_of = {t: g for g, members in partition.items() for t in members}
     cells: dict[str, dict[tuple[int, str], list[bool]]] = defaultdict(lambda: defaultdict(list))
-    for r in records:
+    for r in filter(is_outcome, records):
         cells[r.solver][(r.seed, group_of.get(r.task, ""))].append(r.success)
     out = []
     for s in summaries:
@@ -255,7 +268,7 @@ class Paired:
 def paired(records: Iterable[EpisodeRecord], a: str, b: str) -> Paired:
     """Compare solvers ``a`` and ``b`` (canonical specs) episode by episode."""
     outcome: dict[str, dict[tuple, bool]] = {a: {}, b: {}}
-    for r in records:
+    for r in filter(is_outcome, records):
         if r.solver in outcome:
             outcome[r.solver][(r.suite, r.task, r.seed, r.episode)] = r.success
     shared = outcome[a].keys() & outcome[b].keys()

@@ -5,13 +5,14 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from probeflow_eval.errors import Cancelled
 from probeflow_eval.policies._protocol import FlowModel
 from probeflow_eval.policies._timing import clock
 from probeflow_eval.policies.normalizer import Normalizer
@@ -116,6 +117,9 @@ class FlowPolicy:
         #: (CPU copies), so the chunk can be replayed offline under any solver (``probeflow-eval fidelity``)
         self.recorded_inputs: list[dict[str, Any]] | None = None
         self.task: str | None = None
+        #: polled before every velocity call when set; True raises ``probeflow_eval.errors.Cancelled``, so a
+        #: stop request ends even a long solve within one velocity call
+        self.should_stop: Callable[[], bool] | None = None
         self.reset()
 
     # ------------------------------------------------------------- settings
@@ -147,6 +151,7 @@ class FlowPolicy:
 
         ``task=None`` picks the only task of a one-task policy, else no task.
         """
+        self.chunk_stats = []  # first: a refused reset leaves no stats of the last episode behind
         if seed is None:
             self._generator.seed()
         elif isinstance(seed, int) and not isinstance(seed, bool):
@@ -201,6 +206,18 @@ class FlowPolicy:
             self._predict(obs, self._solver, generator)
 
     # -------------------------------------------------------------- the work
+    def _velocity(self) -> Callable[..., torch.Tensor]:
+        should_stop, velocity = self.should_stop, self.model.velocity
+        if should_stop is None:
+            return velocity
+
+        def cancellable(x: torch.Tensor, t: torch.Tensor, cond: Any) -> torch.Tensor:
+            if should_stop():
+                raise Cancelled("stop requested during a solve")
+            return velocity(x, t, cond)
+
+        return cancellable
+
     def _predict(self, obs: Mapping[str, Any], solver: Solver, generator: torch.Generator,
                  history: Sequence[Mapping[str, Any]] = ()) -> tuple[np.ndarray, ChunkStats]:
         device = self.device
@@ -215,7 +232,7 @@ class FlowPolicy:
                 self.recorded_inputs.append({"obs": {k: v.cpu().clone() if isinstance(v, torch.Tensor) else v
                                                      for k, v in batch.items()}, "x0": x0.cpu().clone()})
             solve_start = clock(device)
-            out = solver.solve(self.model.velocity, x0, cond)
+            out = solver.solve(self._velocity(), x0, cond)
             solved = clock(device)
             if self._decode is not None:
                 x1 = self._decode(out.x1)

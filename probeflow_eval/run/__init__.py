@@ -17,7 +17,7 @@ from probeflow_eval.run.episode import EpisodeCancelled, episode_seed, run_episo
 from probeflow_eval.run.interrupt import RunInterrupted
 from probeflow_eval.run.records import EpisodeRecord
 from probeflow_eval.run.rundir import RunDir, RunDirInUse, read_run
-from probeflow_eval.run.runner import evaluate
+from probeflow_eval.run.runner import PreflightError, RunErrors, evaluate, preflight
 
 __all__ = [
     "BACKENDS",
@@ -27,11 +27,14 @@ __all__ = [
     "RunConfig",
     "RunDir",
     "RunDirInUse",
+    "PreflightError",
+    "RunErrors",
     "RunInterrupted",
     "SolverChoice",
     "episode_seed",
     "evaluate",
     "make_backend",
+    "preflight",
     "read_run",
     "run_episode",
 ]

@@ -2,7 +2,7 @@
 
 Episodes are submitted one at a time (every solver on it), so records come back, and are flushed, per episode.
 Ray restarts a dead actor and retries its task once (``max_restarts`` / ``max_task_retries``); an episode
-that fails after that is recorded as failed, with the error, and the run goes on. On a stop, tasks in flight
+that fails after that is recorded as errors (no outcome, rerun on resume), and the run goes on. On a stop, tasks in flight
 are ended by killing their actors, and a Ray instance this run started is shut down, its processes with it.
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt
 from probeflow_eval.run.records import EpisodeRecord, RecordKey
-from probeflow_eval.run.worker import Emit, Unit, Worker, failed_records
+from probeflow_eval.run.worker import Emit, Unit, Worker, errored_records
 
 
 class _Actor:
@@ -70,6 +70,6 @@ class RayBackend:
                 except ray.exceptions.RayError as err:
                     if interrupt.is_set():
                         return
-                    records = failed_records(config, unit, done, f"ray worker failed: {type(err).__name__}")
+                    records = errored_records(config, unit, done, f"ray worker failed: {type(err).__name__}")
                 for rec in records:
                     emit(rec)

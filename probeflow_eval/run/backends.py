@@ -6,7 +6,8 @@ soon as the episodes in flight are cancelled (they are not recorded, so resuming
 depend on the backend or the number of workers: episode seeds fix scenes and noise.
 
 A unit whose worker dies is retried once in a fresh worker; after that its missing episodes are recorded as
-failed, with the error. Nothing is recorded as failed once the run is stopping.
+errors (``probeflow_eval.errors``: no outcome, in no rate, rerun on resume). Nothing is recorded once the run
+is stopping.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from probeflow_eval.registry import Registry
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt
 from probeflow_eval.run.records import RecordKey
-from probeflow_eval.run.worker import Emit, Unit, Worker, failed_records, serve
+from probeflow_eval.run.worker import Emit, Unit, Worker, errored_records, serve
 
 #: Seconds a stopping worker gets to cancel its episode and exit before it is killed.
 STOP_GRACE_S = 5.0
@@ -63,15 +64,19 @@ def _ray(workers: int, run_dir: Path | None) -> Backend:
 class SerialBackend:
     """Every unit in this process, one after another (the episode in flight is cancelled at its next step)."""
 
-    def __init__(self, run_dir: Path | None = None) -> None:
+    def __init__(self, run_dir: Path | None = None, worker: Worker | None = None) -> None:
         self.run_dir = run_dir
+        self.worker = worker  #: a worker already built for this config (the run's preflight), used once
 
     def run(self, config: RunConfig, units: list[Unit], done: set[RecordKey], emit: Emit, interrupt: Interrupt) -> None:
         from probeflow_eval.run.episode import EpisodeCancelled
 
+        worker, self.worker = self.worker, None
         if not units:
+            if worker is not None:
+                worker.close()
             return
-        worker = Worker(config, self.run_dir)
+        worker = worker or Worker(config, self.run_dir)
         try:
             for unit in units:
                 if interrupt.is_set():
@@ -157,7 +162,7 @@ class ProcessBackend:
 
     def _retry(self, config: RunConfig, dead: _Slot, todo: collections.deque, attempts: collections.Counter,
                done: set[RecordKey], emit: Emit) -> bool:
-        """A worker died: queue its unit once more, or record what is missing as failed. True: work remains."""
+        """A worker died: queue its unit once more, or record what is missing as errors. True: work remains."""
         self._pump([dead], emit, timeout=0)  # records it sent before dying
         dead.process.join()
         dead.conn.close()
@@ -169,7 +174,7 @@ class ProcessBackend:
                       "in a fresh worker", file=sys.stderr, flush=True)
                 todo.appendleft(unit)
             else:
-                for rec in failed_records(config, unit, done, f"worker failed twice: {error}"):
+                for rec in errored_records(config, unit, done, f"worker failed twice: {error}"):
                     emit(rec)
         return bool(todo)
 

@@ -14,6 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from probeflow_eval.errors import Cancelled, PolicyFailure, SimulationDiverged
 from probeflow_eval.run.records import EpisodeRecord
 
 
@@ -35,7 +36,7 @@ class Policy(Protocol):
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
 
 
-class EpisodeCancelled(Exception):
+class EpisodeCancelled(Cancelled):
     """The run is stopping (Ctrl-C, SIGTERM): the episode in flight is dropped, not recorded."""
 
 
@@ -53,16 +54,20 @@ def _mean(values: list[float]) -> float:
 def run_episode(env: Any, policy: Policy, *, suite: str, task: str, seed: int, episode: int, solver: str,
                 on_frame: Callable[[np.ndarray], None] | None = None,
                 should_stop: Callable[[], bool] | None = None) -> EpisodeRecord:
-    """One episode; an env or policy error is recorded in ``error`` (the episode counts as a failure).
+    """One episode. What its exceptions mean is ``probeflow_eval.errors``' rule: a :class:`PolicyFailure` is a
+    counted failure (``failure`` says why), any other exception a machine error (``error``, in no rate).
 
     ``on_frame``, if given, receives ``env.render()`` after the reset and after every step (for videos).
-    ``should_stop`` is polled before every step; when it says yes the episode raises :class:`EpisodeCancelled`.
+    ``should_stop`` is polled before every step and by the policy between velocity calls; when it says yes
+    the episode raises :class:`EpisodeCancelled`.
     """
     scene = episode_seed(seed, episode)
     started = time.perf_counter()
-    env_time, steps, success, error = 0.0, 0, False, None
-    policy.reset(seed=scene, task=task)
+    env_time, steps, success, error, failure = 0.0, 0, False, None, None
+    if should_stop is not None and hasattr(policy, "should_stop"):
+        policy.should_stop = should_stop  # a long solve (RK45 on a VLA, many steps) is cancelled mid-chunk too
     try:
+        policy.reset(seed=scene, task=task)
         obs, info = env.reset(seed=scene)
         if on_frame is not None:
             on_frame(env.render())
@@ -78,17 +83,18 @@ def run_episode(env: Any, policy: Policy, *, suite: str, task: str, seed: int, e
                 on_frame(env.render())
             success = success or bool(info.get("is_success", False))
             if not np.all(np.isfinite(obs["state"])):
-                raise FloatingPointError(f"the simulator returned a non-finite state at step {steps}")
+                raise SimulationDiverged(f"the simulator returned a non-finite state at step {steps}")
             if terminated or truncated:
                 break
-    except EpisodeCancelled:
-        raise
-    except Exception as err:  # noqa: BLE001 - a failing episode is data, the run goes on
-        error = f"{type(err).__name__}: {err}"
-        success = False
+    except Cancelled as err:
+        raise EpisodeCancelled(f"{task} seed {seed} episode {episode} under {solver}") from err
+    except PolicyFailure as err:  # the policy's doing: a counted failure, with the reason
+        failure, success = f"{type(err).__name__}: {err}", False
+    except Exception as err:  # noqa: BLE001 - a machine fault is recorded as an error, not an outcome
+        error, success = f"{type(err).__name__}: {err}", False
     return _record(policy.chunk_stats, suite=suite, task=task, seed=seed, episode=episode, solver=solver,
                    success=success, env_steps=steps, env_ms=1e3 * env_time / max(steps, 1),
-                   wall_s=time.perf_counter() - started, error=error)
+                   wall_s=time.perf_counter() - started, error=error, failure=failure)
 
 
 def _record(stats: list[ChunkStatsLike], **fields: Any) -> EpisodeRecord:

@@ -38,7 +38,9 @@ class EpisodeRecord:
     total_ms: float
     env_ms: float  #: mean per env step
     wall_s: float
-    error: str | None = None  #: why the episode failed, if it raised (it then counts as a failure)
+    #: a machine fault that stopped the episode (``probeflow_eval.errors``): not an outcome, in no rate, retried
+    error: str | None = None
+    failure: str | None = None  #: why the policy failed, when it raised a PolicyFailure (counted as a failure)
     chunk_nfe: tuple[int, ...] = ()
     chunk_steps: tuple[int, ...] = ()
     chunk_calls: tuple[int, ...] = ()
@@ -59,33 +61,85 @@ class EpisodeRecord:
         """
         if not isinstance(data, dict):
             raise ValueError(f"expected a JSON object, got {type(data).__name__}")
+        missing = [name for name in _REQUIRED if name not in data]
+        if missing:
+            raise ValueError(f"missing field {missing[0]!r}")
         try:
-            return cls(
-                suite=str(data["suite"]), task=str(data["task"]), seed=_int(data["seed"]), episode=_int(data["episode"]),
-                solver=str(data["solver"]), success=bool(data["success"]), env_steps=_int(data["env_steps"]),
-                chunks=_int(data["chunks"]), error=data.get("error"),
-                **{name: nan_if_none(data.get(name)) for name in _FLOATS},
-                chunk_nfe=tuple(_int(v) for v in data.get("chunk_nfe") or ()),
-                chunk_steps=tuple(_int(v) for v in data.get("chunk_steps") or ()),
-                chunk_calls=tuple(_int(v) for v in data.get("chunk_calls") or ()),
-                chunk_similarity=tuple(nan_if_none(v) for v in data.get("chunk_similarity") or ()),
+            rec = cls(
+                **{name: _str(data, name) for name in ("suite", "task", "solver")},
+                **{name: _str(data, name, optional=True) for name in ("error", "failure")},
+                **{name: _int(data[name], name) for name in ("seed", "episode", "env_steps", "chunks")},
+                success=_bool(data["success"]),
+                **{name: _float(data.get(name), name) for name in _FLOATS},
+                **{name: tuple(_int(v, name) for v in _list(data, name)) for name in _INT_LISTS},
+                chunk_similarity=tuple(_float(v, "chunk_similarity") for v in _list(data, "chunk_similarity")),
             )
-        except KeyError as err:
-            raise ValueError(f"missing field {err.args[0]!r}") from None
         except (TypeError, ValueError) as err:
             raise ValueError(f"a field has the wrong type: {err}") from None
+        _check_consistent(rec)
+        return rec
+
+    @property
+    def is_error(self) -> bool:
+        """A machine fault, not an outcome: left out of every rate and rerun on resume."""
+        return self.error is not None
 
     @classmethod
-    def failed(cls, *, suite: str, task: str, seed: int, episode: int, solver: str, error: str) -> EpisodeRecord:
-        """An episode that never ran (its worker died twice): a failure, with the reason, and nothing measured."""
+    def errored(cls, *, suite: str, task: str, seed: int, episode: int, solver: str, error: str,
+                wall_s: float = 0.0) -> EpisodeRecord:
+        """An episode a machine fault stopped (a worker died twice, a write failed): no outcome, nothing measured."""
         return cls(suite=suite, task=task, seed=seed, episode=episode, solver=solver, success=False, env_steps=0,
-                   chunks=0, wall_s=0.0, error=error, **{name: math.nan for name in _FLOATS if name != "wall_s"})
+                   chunks=0, wall_s=wall_s, error=error, **{name: math.nan for name in _FLOATS if name != "wall_s"})
 
 
 _FLOATS = ("nfe", "steps", "calls", "similarity", "encoder_ms", "solver_ms", "total_ms", "env_ms", "wall_s")
+_INT_LISTS = ("chunk_nfe", "chunk_steps", "chunk_calls")
+_REQUIRED = ("suite", "task", "seed", "episode", "solver", "success", "env_steps", "chunks")
 
 
-def _int(value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
-        raise ValueError(f"expected an int, got {value!r}")
+def _int(value: Any, name: str = "value") -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value != int(value):
+        raise ValueError(f"{name} must be an int, got {value!r}")
     return int(value)
+
+
+def _bool(value: Any) -> bool:
+    if not isinstance(value, bool):  # bool("false") is True: a string here is a damaged line, not a success
+        raise ValueError(f"success must be true or false, got {value!r}")
+    return value
+
+
+def _float(value: Any, name: str) -> float:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        raise ValueError(f"{name} must be a number or null, got {value!r}")
+    return nan_if_none(value)
+
+
+def _str(data: dict[str, Any], name: str, optional: bool = False) -> str | None:
+    value = data.get(name)
+    if value is None and optional:
+        return None
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{name} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _list(data: dict[str, Any], name: str) -> list[Any]:
+    value = data.get(name)
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise ValueError(f"{name} must be a list, got {value!r}")
+    return value
+
+
+def _check_consistent(rec: EpisodeRecord) -> None:
+    """Fields that must agree: counts are not negative, per-chunk lists have one entry per chunk."""
+    if rec.env_steps < 0 or rec.chunks < 0:
+        raise ValueError(f"env_steps and chunks must be >= 0, got {rec.env_steps} and {rec.chunks}")
+    for name in (*_INT_LISTS, "chunk_similarity"):
+        values = getattr(rec, name)
+        if values and len(values) != rec.chunks:
+            raise ValueError(f"{name} has {len(values)} entries for {rec.chunks} chunks")
+    if rec.is_error and rec.success:
+        raise ValueError("a record with an error cannot be a success")

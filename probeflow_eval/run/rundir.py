@@ -6,7 +6,10 @@ Layout::
                               "policy_pin": {"spec", "location", "sha256"}, "versions", "git_revision",
                               "hardware", "torch_threads", "command", "created"}
     episodes.jsonl           one EpisodeRecord per line, appended and flushed as each episode ends
-    episodes.rejected.jsonl  lines moved out of episodes.jsonl: {"line", "reason", "text"} (damaged or duplicate)
+    episodes.rejected.jsonl  lines moved out of episodes.jsonl: {"line", "reason", "text"} (damaged, duplicate, or
+                             a record outside the run's config)
+    episodes.errors.jsonl    error records (a machine fault stopped the episode; ``probeflow_eval.errors``) moved
+                             out of episodes.jsonl when a resume reruns their episodes: the history of faults
     summary.json             aggregates (``probeflow_eval.aggregate``), rewritten at the end of every run
     episodes.jsonl.gz        instead of episodes.jsonl in an archived run (``gzip episodes.jsonl``; ~6x smaller,
                              for committing large runs): read like it, never written (gunzip it to resume)
@@ -14,6 +17,11 @@ Layout::
 
 Everything written is strict JSON (no NaN). Version-1 directories (before the format tag; solvers keyed by
 the user's spelling) read the same: their specs are canonicalised on the way in.
+
+Records are read strictly: a line that is not a record of this run's config (a wrong type, ``"success":
+"false"``, a task, seed, episode or solver the manifest does not have) is damaged, named by file:line, moved
+aside on resume, and its episode runs again. Every write goes through ``probeflow_eval._io`` (no link is
+followed; a member of the directory that is a link is refused).
 
 A run holds an exclusive ``flock`` on ``.lock`` for its whole life, so a second run on the same directory is
 refused, naming the holder's pid; the lock dies with its process, so a killed run never blocks the next one.
@@ -34,14 +42,17 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from probeflow_eval._io import make_dir, open_append, open_lock, refuse_link, write_all
 from probeflow_eval._json import dumps, write_atomic
 from probeflow_eval.run.config import RunConfig, canonical_identity, canonical_spec
 from probeflow_eval.run.records import EpisodeRecord, RecordKey
 
 FORMAT, VERSION = "probeflow-run", 2
-MANIFEST, EPISODES, REJECTED, SUMMARY, LOCK = (
-    "manifest.json", "episodes.jsonl", "episodes.rejected.jsonl", "summary.json", ".lock")
+MANIFEST, EPISODES, REJECTED, ERRORS, SUMMARY, LOCK = (
+    "manifest.json", "episodes.jsonl", "episodes.rejected.jsonl", "episodes.errors.jsonl", "summary.json", ".lock")
 ARCHIVED = EPISODES + ".gz"
+#: every file a run directory may hold at its top level (what other commands must never write over)
+MEMBERS = (MANIFEST, EPISODES, ARCHIVED, REJECTED, ERRORS, SUMMARY, LOCK)
 
 
 class RunDirInUse(ValueError):
@@ -70,20 +81,25 @@ class Scan:
                  f"dropped line {line})")
 
 
-def scan_episodes(path: Path) -> Scan:
-    """Parse ``episodes.jsonl`` line by line; old records get canonical solver specs."""
+def scan_episodes(path: Path, config: dict[str, Any] | None = None) -> Scan:
+    """Parse ``episodes.jsonl`` line by line; old records get canonical solver specs.
+
+    ``config`` (a manifest's): a record of another suite, task, seed, episode or solver is damaged.
+    """
     scan = Scan([], [], [])
-    archived = path.with_name(path.name + ".gz")
-    if not path.exists() and not archived.exists():
+    data = _read_episodes(path)
+    if data is None:
         return scan
+    check = _config_check(config)
     first_line: dict[RecordKey, int] = {}
-    data = path.read_bytes() if path.exists() else gzip.decompress(archived.read_bytes())
     for number, raw in enumerate(data.split(b"\n"), start=1):
         text = raw.decode("utf-8", errors="replace")
         if not text.strip():
             continue
         try:
             rec = EpisodeRecord.from_json(json.loads(text))
+            rec = dataclasses.replace(rec, solver=canonical_spec(rec.solver))
+            check(rec)
         except json.JSONDecodeError as err:
             why = "cut off: no newline at the end, as a kill mid-write leaves it" if number == data.count(b"\n") + 1 else f"not JSON: {err.msg}"
             scan.damaged.append((number, text, why))
@@ -91,13 +107,56 @@ def scan_episodes(path: Path) -> Scan:
         except ValueError as err:
             scan.damaged.append((number, text, str(err)))
             continue
-        rec = dataclasses.replace(rec, solver=canonical_spec(rec.solver))
-        if rec.key() in first_line:
-            scan.duplicates.append((number, text, first_line[rec.key()]))
-            continue
-        first_line[rec.key()] = number
-        scan.records.append(rec)
+        _keep(scan, first_line, rec, number, text)
     return scan
+
+
+def _keep(scan: Scan, first_line: dict[RecordKey, int], rec: EpisodeRecord, number: int, text: str) -> None:
+    """Keep the first record of each key, except that an outcome replaces an earlier error record."""
+    key = rec.key()
+    if key not in first_line:
+        first_line[key] = number
+        scan.records.append(rec)
+        return
+    at = next(i for i, r in enumerate(scan.records) if r.key() == key)
+    if scan.records[at].is_error and not rec.is_error:
+        scan.records[at] = rec
+        first_line[key] = number
+        return
+    scan.duplicates.append((number, text, first_line[key]))
+
+
+def _read_episodes(path: Path) -> bytes | None:
+    """The bytes of ``episodes.jsonl`` (or of its archive, decompressed); None when neither exists."""
+    archived = path.with_name(path.name + ".gz")
+    if path.exists():
+        return path.read_bytes()
+    if not archived.exists():
+        return None
+    try:
+        return gzip.decompress(archived.read_bytes())
+    except (OSError, EOFError, gzip.BadGzipFile) as err:
+        raise ValueError(f"{archived} is not a readable gzip archive ({err or 'cut off'}); restore it from where it "
+                         "came from, or gunzip what is left of it and resume") from None
+
+
+def _config_check(config: dict[str, Any] | None) -> Any:
+    """A function that raises ValueError for a record outside ``config`` (a manifest's; None: accept all)."""
+    if not config:
+        return lambda rec: None
+    tasks, seeds = set(config.get("tasks") or ()), set(config.get("seeds") or ())
+    episodes, suite = config.get("episodes"), config.get("suite")
+    specs = {canonical_spec(s) for s in config.get("solvers") or ()}
+
+    def check(rec: EpisodeRecord) -> None:
+        for what, value, allowed in (("suite", rec.suite, {suite} if suite else set()), ("task", rec.task, tasks),
+                                     ("seed", rec.seed, seeds), ("solver", rec.solver, specs)):
+            if allowed and value not in allowed:
+                raise ValueError(f"not a record of this run: its {what} {value!r} is not in the run's config")
+        if isinstance(episodes, int) and not 0 <= rec.episode < episodes:
+            raise ValueError(f"not a record of this run: episode {rec.episode} is outside its 0..{episodes - 1}")
+
+    return check
 
 
 def read_manifest(run: Path) -> dict[str, Any]:
@@ -144,7 +203,7 @@ def read_run(run: Path) -> tuple[dict[str, Any], list[EpisodeRecord]]:
     """A run directory's manifest and records, read only: damaged lines and duplicates are named, not moved."""
     run = Path(run)
     manifest = read_manifest(run)
-    scan = scan_episodes(run / EPISODES)
+    scan = scan_episodes(run / EPISODES, manifest["config"])
     scan.report(run / EPISODES)
     return manifest, scan.records
 
@@ -155,7 +214,7 @@ class RunDir:
     def __init__(self, path: Path, lock_fd: int, records: list[EpisodeRecord], labels: dict[str, str]) -> None:
         self.path = path
         self._lock_fd = lock_fd
-        self.records = records
+        self.records = records  #: outcomes only: a resume moves error records out (they run again)
         self.labels = labels  #: canonical spec -> the spelling of the run that created the directory
         self.done: set[RecordKey] = {r.key() for r in records}
         self._episodes_fd: int | None = None
@@ -165,8 +224,9 @@ class RunDir:
         """Create ``path`` for ``config`` or reopen it to resume; refuse a different config or a live writer."""
         path = Path(path)
         try:
-            path.mkdir(parents=True, exist_ok=True)
-            lock_fd = os.open(path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+            make_dir(path)
+            _refuse_linked_members(path)
+            lock_fd = open_lock(path / LOCK)
         except OSError as err:
             raise ValueError(f"cannot write the output directory {path}: {err.strerror or err}") from None
         try:
@@ -185,8 +245,11 @@ class RunDir:
     def append(self, record: EpisodeRecord) -> None:
         """Append one record as one ``write`` of a whole line (O_APPEND), flushed to the OS before returning."""
         if self._episodes_fd is None:
-            self._episodes_fd = os.open(self.path / EPISODES, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        os.write(self._episodes_fd, (dumps(record.to_json()) + "\n").encode())
+            self._episodes_fd = open_append(self.path / EPISODES)
+        try:
+            write_all(self._episodes_fd, (dumps(record.to_json()) + "\n").encode())
+        except OSError as err:  # name the file: "No space left on device" alone does not say where
+            raise OSError(err.errno, f"cannot append an episode record: {err.strerror}", str(self.path / EPISODES)) from None
         self.records.append(record)
         self.done.add(record.key())
 
@@ -243,20 +306,43 @@ def _check_or_write_manifest(path: Path, config: RunConfig) -> None:
 
 
 def _repair(path: Path) -> list[EpisodeRecord]:
-    """Move damaged and duplicate lines of episodes.jsonl to episodes.rejected.jsonl, warning about each."""
-    scan = scan_episodes(path / EPISODES)
+    """Move damaged and duplicate lines of episodes.jsonl to episodes.rejected.jsonl and error records to
+    episodes.errors.jsonl, warning about each; what stays are the outcomes (their episodes are done)."""
+    scan = scan_episodes(path / EPISODES, read_manifest(path)["config"])
     scan.report(path / EPISODES)
     moved = [(n, t, why) for n, t, why in scan.damaged] + [(n, t, f"duplicate of line {k}") for n, t, k in scan.duplicates]
+    errors = [r for r in scan.records if r.is_error]
+    kept = [r for r in scan.records if not r.is_error]
     episodes = path / EPISODES
     cut_tail = episodes.exists() and episodes.stat().st_size and not episodes.read_bytes().endswith(b"\n")
-    if moved or cut_tail:  # a last line without its newline would fuse with the next append
+    if moved or errors or cut_tail:  # a last line without its newline would fuse with the next append
         if moved:
-            with open(path / REJECTED, "a") as sink:
-                sink.writelines(dumps({"line": n, "reason": why, "text": t}) + "\n" for n, t, why in sorted(moved))
-        write_atomic(episodes, "".join(dumps(r.to_json()) + "\n" for r in scan.records))
+            _append_lines(path / REJECTED, [dumps({"line": n, "reason": why, "text": t}) for n, t, why in sorted(moved)])
+        if errors:
+            _append_lines(path / ERRORS, [dumps(r.to_json()) for r in errors])
+        write_atomic(episodes, "".join(dumps(r.to_json()) + "\n" for r in kept))
     if moved:
         warn(f"moved {len(moved)} line(s) to {path / REJECTED}; their episodes run again")
-    return scan.records
+    if errors:
+        warn(f"{len(errors)} episode(s) had stopped on a machine error (first: {errors[0].error}); running them "
+             f"again (their error records are kept in {path / ERRORS})")
+    return kept
+
+
+def _append_lines(path: Path, lines: list[str]) -> None:
+    fd = open_append(path)
+    try:
+        write_all(fd, "".join(line + "\n" for line in lines).encode())
+    finally:
+        os.close(fd)
+
+
+def _refuse_linked_members(path: Path) -> None:
+    """A run directory someone handed over may hold links planted to redirect our writes: refuse it whole."""
+    for name in MEMBERS:
+        refuse_link(path / name)
+    if (path / "chunks").is_symlink():
+        refuse_link(path / "chunks")
 
 
 def _provenance() -> dict[str, Any]:

@@ -1,4 +1,9 @@
-"""``evaluate``: every (task, seed, episode, solver) of a config not yet in its run directory, then the summary."""
+"""``evaluate``: every (task, seed, episode, solver) of a config not yet in its run directory, then the summary.
+
+Before anything is written, a **preflight** loads the policy and builds, resets (and, for videos, renders) one
+env in this process, so a broken setup (a bad ``MUJOCO_GL``, unreadable weights, an unusable device, no
+display for videos) is refused with nothing on disk, instead of becoming an error record per episode.
+"""
 
 from __future__ import annotations
 
@@ -6,12 +11,25 @@ from collections import Counter
 from pathlib import Path
 
 from probeflow_eval.aggregate import SolverSummary, summarize
-from probeflow_eval.run.backends import make_backend
+from probeflow_eval.run.backends import SerialBackend, make_backend
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt, RunInterrupted
-from probeflow_eval.run.records import EpisodeRecord
-from probeflow_eval.run.rundir import RunDir
-from probeflow_eval.run.worker import make_units
+from probeflow_eval.run.records import EpisodeRecord, RecordKey
+from probeflow_eval.run.rundir import EPISODES, MANIFEST, RunDir, read_manifest, scan_episodes
+from probeflow_eval.run.worker import Worker, make_units
+
+
+class PreflightError(ValueError):
+    """The setup cannot run one episode (refused before anything is written)."""
+
+
+class RunErrors(Exception):
+    """Raised by ``evaluate`` when episodes stopped on machine errors: they are recorded as errors, in no rate,
+    and a rerun of the same command retries them. ``summaries`` holds what was written."""
+
+    def __init__(self, summaries: list[SolverSummary], count: int, first: str) -> None:
+        self.summaries, self.count, self.first = summaries, count, first
+        super().__init__(f"{count} episode(s) stopped on a machine error and are in no rate (first: {first})")
 
 
 def evaluate(config: RunConfig, out: str | Path, *, workers: int = 1, backend: str = "local",
@@ -28,6 +46,11 @@ def evaluate(config: RunConfig, out: str | Path, *, workers: int = 1, backend: s
     out = Path(out)
     runner = make_backend(backend, workers, out)  # bad --backend / --workers: refused before anything is written
     set_single_thread()  # before the manifest, which records the thread count
+    worker = preflight(config, out) if _work_remains(config, out) else None
+    if isinstance(runner, SerialBackend):
+        runner.worker = worker  # the serial backend runs on the policy and env the preflight built
+    elif worker is not None:
+        worker.close()
     with RunDir.open(out, config) as run, Interrupt() as interrupt, _Progress(config, run, progress) as bar:
         def emit(rec: EpisodeRecord) -> None:
             run.append(rec)
@@ -38,7 +61,45 @@ def evaluate(config: RunConfig, out: str | Path, *, workers: int = 1, backend: s
         run.write_summary(summaries)
         if interrupt.signum is not None:
             raise RunInterrupted(interrupt.signum, len(run.done), _total(config))
+    errors = [r for r in run.records if r.is_error]
+    if errors:
+        raise RunErrors(summaries, len(errors), str(errors[0].error))
     return summaries
+
+
+def preflight(config: RunConfig, out: Path) -> Worker:
+    """Load the policy and build, reset (and render, for videos) the first task's env, in this process."""
+    from probeflow_eval.run.episode import episode_seed
+
+    stage = "loading the policy"
+    try:
+        worker = Worker(config, out)
+        stage = f"building the {config.suite} env for {config.tasks[0]}"
+        env = worker._env(config.tasks[0], bool(config.videos))
+        stage = f"resetting the {config.tasks[0]} env"
+        env.reset(seed=episode_seed(config.seeds[0], 0))
+        if config.videos:
+            stage = "rendering a video frame"
+            env.render()
+    except (ValueError, FileNotFoundError) as err:
+        raise PreflightError(f"preflight ({stage}): {err}") from None
+    except Exception as err:  # noqa: BLE001 - any failure here would fail every episode the same way
+        raise PreflightError(f"preflight ({stage}) failed, so no episode could run; nothing was written: "
+                             f"{type(err).__name__}: {err}") from None
+    return worker
+
+
+def _work_remains(config: RunConfig, out: Path) -> bool:
+    """False when ``out`` already holds an outcome for every episode of ``config`` (a rerun only prints)."""
+    if not (out / MANIFEST).is_file():
+        return True
+    try:
+        records = scan_episodes(out / EPISODES, read_manifest(out)["config"]).records
+    except (OSError, ValueError):
+        return True  # opening the directory will say what is wrong with it
+    done: set[RecordKey] = {r.key() for r in records if not r.is_error}
+    return any((config.suite, t, s, e, spec) not in done for t in config.tasks for s in config.seeds
+               for e in range(config.episodes) for spec in config.specs)
 
 
 def _total(config: RunConfig) -> int:

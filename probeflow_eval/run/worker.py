@@ -48,10 +48,10 @@ def make_units(config: RunConfig, done: set[RecordKey]) -> list[Unit]:
     return units
 
 
-def failed_records(config: RunConfig, unit: Unit, done: Iterable[RecordKey], error: str) -> list[EpisodeRecord]:
-    """Records for every episode of ``unit`` not in ``done``: failures that never ran, with the reason."""
+def errored_records(config: RunConfig, unit: Unit, done: Iterable[RecordKey], error: str) -> list[EpisodeRecord]:
+    """Records for every episode of ``unit`` not in ``done``: errors (no outcome, rerun on resume), with the reason."""
     done = set(done)
-    return [EpisodeRecord.failed(suite=s, task=t, seed=seed, episode=e, solver=spec, error=error)
+    return [EpisodeRecord.errored(suite=s, task=t, seed=seed, episode=e, solver=spec, error=error)
             for s, t, seed, e, spec in unit.keys(config) if (s, t, seed, e, spec) not in done]
 
 
@@ -85,29 +85,42 @@ class Worker:
 
     def run(self, unit: Unit, done: frozenset[RecordKey], emit: Emit, should_stop: Callable[[], bool] = lambda: False) -> None:
         """Every (episode, solver) of ``unit`` not in ``done``; raises EpisodeCancelled when told to stop."""
-        from probeflow_eval.run.episode import run_episode
-
         c = self.config
         for episode in unit.episodes:
             for choice in c.solvers:
-                if (c.suite, unit.task, unit.seed, episode, choice.spec) in done:
-                    continue
-                video = self.video_dir is not None and unit.seed == c.seeds[0] and episode < c.videos
-                frames: list = []
-                self.policy.solver = choice.solver
-                rec = run_episode(self._env(unit.task, video), self.policy, suite=c.suite, task=unit.task, seed=unit.seed,
-                                  episode=episode, solver=choice.spec, on_frame=frames.append if video else None,
-                                  should_stop=should_stop)
-                if video:
-                    from probeflow_eval.video import write_video
+                if (c.suite, unit.task, unit.seed, episode, choice.spec) not in done:
+                    emit(self._episode(unit, episode, choice, should_stop))
 
-                    name = f"{unit.task}__{choice.label.replace('/', '-')}__seed{unit.seed}_ep{episode}.gif"
-                    write_video(self.video_dir / name, frames)
-                if self.chunk_dir is not None:  # before the record: a record on disk always has its chunks
-                    from probeflow_eval.run.chunks import write_chunks
+    def _episode(self, unit: Unit, episode: int, choice: Any, should_stop: Callable[[], bool]) -> EpisodeRecord:
+        """One episode and the files that go with its record; a failed write makes the record an error."""
+        from probeflow_eval.run.episode import run_episode
 
-                    write_chunks(self.chunk_dir, rec.key(), self.policy.recorded_inputs)
-                emit(rec)
+        c = self.config
+        video = self.video_dir is not None and unit.seed == c.seeds[0] and episode < c.videos
+        frames: list = []
+        self.policy.solver = choice.solver
+        try:
+            env = self._env(unit.task, video)
+        except Exception as err:  # noqa: BLE001 - an env that cannot be built is a machine error, not an outcome
+            return EpisodeRecord.errored(suite=c.suite, task=unit.task, seed=unit.seed, episode=episode,
+                                         solver=choice.spec, error=f"building the env: {type(err).__name__}: {err}")
+        rec = run_episode(env, self.policy, suite=c.suite, task=unit.task, seed=unit.seed, episode=episode,
+                          solver=choice.spec, on_frame=frames.append if video else None, should_stop=should_stop)
+        try:
+            if video:
+                from probeflow_eval.video import write_video
+
+                name = f"{unit.task}__{choice.label.replace('/', '-')}__seed{unit.seed}_ep{episode}.gif"
+                write_video(self.video_dir / name, frames)
+            if self.chunk_dir is not None:  # before the record: a record on disk always has its chunks
+                from probeflow_eval.run.chunks import write_chunks
+
+                write_chunks(self.chunk_dir, rec.key(), self.policy.recorded_inputs)
+        except OSError as err:  # a full disk: the episode's files are missing, so it has no usable record
+            return EpisodeRecord.errored(suite=c.suite, task=unit.task, seed=unit.seed, episode=episode,
+                                         solver=choice.spec, wall_s=rec.wall_s,
+                                         error=f"writing its files: {type(err).__name__}: {err}")
+        return rec
 
     def close(self) -> None:
         for env in self.envs.values():

@@ -12,13 +12,19 @@ from typing import Any, ClassVar
 import torch
 
 from probeflow_eval import _tree
+from probeflow_eval.errors import PolicyFailure
 
 #: ``velocity(x, t, cond) -> v``: ``x`` is ``[b, ...]``, ``t`` a float tensor ``[b]`` (0 = noise, 1 = action).
 Velocity = Callable[[torch.Tensor, torch.Tensor, Any], torch.Tensor]
 
 
-class NonFiniteVelocityError(FloatingPointError):
-    """The velocity field returned NaN or inf; no actions are returned."""
+#: The most velocity evaluations (steps) any solver option may ask for per chunk: 20x Euler-50, and 5x the
+#: fidelity reference Euler-200. Beyond it a "step count" is a typo that would never finish a chunk.
+MAX_STEPS = 1000
+
+
+class NonFiniteVelocityError(FloatingPointError, PolicyFailure):
+    """The velocity field returned NaN or inf; no actions are returned (the policy's failure, not an error)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,6 +251,11 @@ def format_value(value: Any) -> str:
 
 
 # ------------------------------------------------------------- validation
+def require_steps(n: int, solver: str, name: str = "n", low: int = 1) -> None:
+    """``low <= n <= MAX_STEPS``, or a ValueError that states the bound."""
+    require(low <= n <= MAX_STEPS, solver, f"{name} (steps) must be in {low}..{MAX_STEPS}", n)
+
+
 def require(condition: bool, solver: str, what: str, got: Any) -> None:
     if not condition:
         raise ValueError(f"{solver}: {what}, got {got!r}")

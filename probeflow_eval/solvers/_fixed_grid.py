@@ -7,7 +7,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require
+from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require, require_steps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,7 +33,7 @@ class FixedGridRK(Solver):
     n: int = option(10, "number of uniform steps")
 
     def __post_init__(self) -> None:
-        require(self.n >= 1, self.name, "n (steps) must be >= 1", self.n)
+        require_steps(self.n, self.name)
 
     def _solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
         tab, dt = self.tableau, 1.0 / self.n

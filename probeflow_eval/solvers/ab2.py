@@ -5,7 +5,7 @@ from typing import Any
 
 import torch
 
-from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require
+from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require, require_steps
 from probeflow_eval.solvers._registry import register_solver
 
 
@@ -24,7 +24,7 @@ class AB2Solver(Solver):
     n: int = option(10, "number of uniform steps")
 
     def __post_init__(self) -> None:
-        require(self.n >= 1, self.name, "n (steps) must be >= 1", self.n)
+        require_steps(self.n, self.name)
 
     def _solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
         dt = 1.0 / self.n

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from probeflow_eval.solvers._base import option, require
+from probeflow_eval.solvers._base import option, require, require_steps
 from probeflow_eval.solvers._registry import register_solver
 from probeflow_eval.solvers._time_grid import TimeGridEuler
 
@@ -22,6 +22,7 @@ class DenseJumpSolver(TimeGridEuler):
 
     def __post_init__(self) -> None:
         require(self.n >= 2, self.name, "n must be >= 2 (at least one dense step before the jump)", self.n)
+        require_steps(self.n, self.name, low=2)
         require(0 < self.t_jump < 1, self.name, "t_jump must be in (0, 1)", self.t_jump)
 
     @property

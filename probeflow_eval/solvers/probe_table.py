@@ -3,7 +3,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 
-from probeflow_eval.solvers._base import Solver, option, require
+from probeflow_eval.solvers._base import MAX_STEPS, Solver, option, require
 from probeflow_eval.solvers._registry import register_solver
 from probeflow_eval.solvers.probeflow import ProbeMixin
 
@@ -35,6 +35,7 @@ class ProbeTableSolver(ProbeMixin, Solver):
         require(len(self.n) == len(self.s) + 1, self.name, f"n must list len(s) + 1 = {len(self.s) + 1} step counts",
                 self.n)
         require(all(k >= 2 for k in self.n), self.name, "every n must be >= 2 (the probe already costs two)", self.n)
+        require(max(self.n) <= MAX_STEPS, self.name, f"every n must be <= {MAX_STEPS}", self.n)
         require(all(a >= b for a, b in zip(self.n, self.n[1:])), self.name,
                 "n must not increase with S (a straighter field never gets more steps)", self.n)
         require(0 < self.probe_dt < 1, self.name, "probe_dt must be in (0, 1)", self.probe_dt)

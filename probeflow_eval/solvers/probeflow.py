@@ -15,6 +15,7 @@ from probeflow_eval.solvers._base import (
     Velocity,
     option,
     require,
+    require_steps,
     time_dtype,
 )
 from probeflow_eval.solvers._registry import register_solver
@@ -133,6 +134,7 @@ class ProbeFlowSolver(ProbeMixin, Solver):
         require(0 < self.probe_dt < 1, self.name, "probe_dt must be in (0, 1)", self.probe_dt)
         require(self.n_min >= 2, self.name, "n_min must be >= 2 (the probe already costs two evaluations)", self.n_min)
         require(self.n_min <= self.n_max, self.name, f"n_max must be >= n_min={self.n_min}", self.n_max)
+        require_steps(self.n_max, self.name, "n_max", low=2)
         require(self.n_step >= 1, self.name, "n_step must be >= 1", self.n_step)
         require(self.batch in ("per_sample", "min"), self.name, "batch must be 'per_sample' or 'min'", self.batch)
 

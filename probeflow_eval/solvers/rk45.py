@@ -7,7 +7,7 @@ import torch
 from torchdiffeq import odeint  # imported here, not lazily: a first import under inference_mode makes its
 # tableau tensors inference tensors, which later breaks gradient-enabled solves
 
-from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, checked_velocity, option, require, time_dtype
+from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, checked_velocity, MAX_STEPS, option, require, time_dtype
 from probeflow_eval.solvers._registry import register_solver
 
 
@@ -49,7 +49,8 @@ class RK45Solver(Solver):
     def __post_init__(self) -> None:
         require(self.rtol > 0, self.name, "rtol must be > 0", self.rtol)
         require(self.atol > 0, self.name, "atol must be > 0", self.atol)
-        require(self.max_steps >= 1, self.name, "max_steps must be >= 1", self.max_steps)
+        require(1 <= self.max_steps <= 100 * MAX_STEPS, self.name, f"max_steps must be in 1..{100 * MAX_STEPS}",
+                self.max_steps)
 
     def _solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
         if not self.per_sample:

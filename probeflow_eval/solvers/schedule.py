@@ -3,7 +3,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from probeflow_eval.solvers._base import option, require
+from probeflow_eval.solvers._base import MAX_STEPS, option, require
 from probeflow_eval.solvers._registry import register_solver
 from probeflow_eval.solvers._time_grid import TimeGridEuler
 
@@ -24,7 +24,7 @@ class ScheduleSolver(TimeGridEuler):
 
     def __post_init__(self) -> None:
         t = self.times
-        require(len(t) >= 2, self.name, "times needs at least two entries (0 and 1)", t)
+        require(2 <= len(t) <= MAX_STEPS + 1, self.name, f"times needs 2..{MAX_STEPS + 1} entries (0, ..., 1)", t)
         require(all(math.isfinite(v) for v in t), self.name, "times must be finite", t)
         require(t[0] == 0.0, self.name, "times must start at 0", t)
         require(t[-1] == 1.0, self.name, "times must end at 1", t)

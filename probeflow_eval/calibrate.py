@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from probeflow_eval.fidelity import BATCH, DEFAULT_REFERENCE, ORACLE_MAX_STEPS, Replay, euler_errors, oracle, rms_error
+from probeflow_eval.fidelity import (BATCH, DEFAULT_REFERENCE, ORACLE_MAX_STEPS, RecordedRun, Replay, euler_errors,
+                                    oracle, rms_error, unique_seeds)
 from probeflow_eval.registry import Registry
 from probeflow_eval.solvers import make_solver
 
@@ -146,10 +147,12 @@ def calibrate(run: Path, family: str, *, tolerance: float | None = None, nfe_bud
               source_solver: str | None = None) -> Calibration:
     from probeflow_eval.policies import set_single_thread
 
+    proposer = check_request(family, tolerance, nfe_budget, statistic, base, fit_seeds, test_seeds, reference)
+    recorded = RecordedRun.open(Path(run))
+    fit_seeds, test_seeds = _split(recorded, fit_seeds, test_seeds, source_solver)
     set_single_thread()
-    fit, test, fit_seeds, test_seeds = _split(run, tolerance, nfe_budget, statistic, fit_seeds, test_seeds,
-                                              reference, source_solver)
-    proposer = FAMILIES.get(family)
+    fit = Data(recorded.replay(fit_seeds, source_solver, flag="--fit-seeds"), reference)
+    test = Data(recorded.replay(test_seeds, source_solver, flag="--test-seeds"), reference)
     measured = [fit.measure(spec) for spec in proposer(fit, base)]
     chosen = pick(measured, statistic, tolerance, nfe_budget)
     rule = f"{statistic} error <= {tolerance:g}" if tolerance is not None else f"mean NFE <= {nfe_budget:g}"
@@ -165,25 +168,55 @@ def calibrate(run: Path, family: str, *, tolerance: float | None = None, nfe_bud
     )
 
 
-def _split(run, tolerance, nfe_budget, statistic, fit_seeds, test_seeds, reference, source_solver):
-    from probeflow_eval.fidelity import load_replay
-    from probeflow_eval.run.chunks import read_chunks
-    from probeflow_eval.run.rundir import read_run
-
+def check_request(family: str, tolerance: float | None, nfe_budget: float | None, statistic: str, base: str,
+                  fit_seeds: Sequence[int] | None, test_seeds: Sequence[int] | None, reference: str) -> Family:
+    """Everything about a calibration that can be checked without the run, before anything is loaded (a bad
+    flag found after the replay would cost minutes on a large run). Returns the family's proposer."""
     if (tolerance is None) == (nfe_budget is None):
         raise ValueError("give exactly one of --tolerance E and --nfe-budget B")
-    if (tolerance is not None and not tolerance > 0) or (nfe_budget is not None and not nfe_budget >= 1):
-        raise ValueError(f"--tolerance must be > 0 and --nfe-budget >= 1, got {tolerance or nfe_budget}")
+    if tolerance is not None and not tolerance > 0:
+        raise ValueError(f"--tolerance must be > 0, got {tolerance}")
+    if nfe_budget is not None and not nfe_budget >= 1:
+        raise ValueError(f"--nfe-budget must be >= 1, got {nfe_budget}")
     if statistic not in STATISTICS:
         raise ValueError(f"--statistic must be one of {', '.join(STATISTICS)}, got {statistic!r}")
-    seeds = sorted({r.seed for r in read_chunks(run, read_run(run)[1]).source})
-    fit_seeds = list(fit_seeds) if fit_seeds else seeds[:-1] if len(seeds) > 1 else seeds
-    test_seeds = list(test_seeds) if test_seeds else [s for s in seeds if s not in fit_seeds] or fit_seeds
-    if set(fit_seeds) & set(test_seeds) and len(seeds) > 1:
-        raise ValueError(f"fit seeds {fit_seeds} and test seeds {test_seeds} overlap; hold some seeds out")
-    fit = Data(load_replay(run, fit_seeds, source_solver)[0], reference)
-    test = Data(load_replay(run, test_seeds, source_solver)[0], reference)
-    return fit, test, fit_seeds, test_seeds
+    proposer = FAMILIES.get(family)
+    _check_base(family, base)
+    make_solver(reference)
+    unique_seeds(fit_seeds, "--fit-seeds")
+    unique_seeds(test_seeds, "--test-seeds")
+    return proposer
+
+
+def _check_base(family: str, base: str) -> None:
+    """--base is the probeflow family's spec to set epsilon on; every candidate it makes must be a solver."""
+    from probeflow_eval.solvers import parse_spec
+
+    if family != "probeflow":
+        if base:
+            raise ValueError(f"--base applies to the probeflow family only; --family {family} takes none, got {base!r}")
+        return
+    if base:
+        name, options = parse_spec(base)
+        if name != "probeflow":
+            raise ValueError(f"--base must be a probeflow spec (e.g. probeflow:n_max=20), got {base!r}")
+        if "epsilon" in options:
+            raise ValueError(f"--base must not set epsilon: the calibration sets it, got {base!r}")
+    for spec in _probeflow(None, base):  # type: ignore[arg-type]  # the probeflow grid needs no data
+        make_solver(spec)
+
+
+def _split(recorded: RecordedRun, fit_seeds: Sequence[int] | None, test_seeds: Sequence[int] | None,
+           source_solver: str | None) -> tuple[list[int], list[int]]:
+    """The fit and test seeds (defaults: all but the last, the last), checked against the seeds with chunks."""
+    seeds = recorded.seeds(source_solver)
+    fit = list(fit_seeds) if fit_seeds else seeds[:-1] if len(seeds) > 1 else seeds
+    test = list(test_seeds) if test_seeds else [s for s in seeds if s not in fit] or fit
+    if set(fit) & set(test) and len(seeds) > 1:
+        raise ValueError(f"fit seeds {fit} and test seeds {test} overlap; hold some seeds out")
+    recorded.select(fit, source_solver, flag="--fit-seeds")  # a seed without chunks is named before the replay
+    recorded.select(test, source_solver, flag="--test-seeds")
+    return fit, test
 
 
 def markdown(c: Calibration) -> str:

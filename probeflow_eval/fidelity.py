@@ -11,6 +11,8 @@ bound any adaptive schedule that integrates with Euler can reach.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import io
 import math
 import time
 from collections.abc import Sequence
@@ -20,9 +22,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from probeflow_eval.run.chunks import ChunkSet, read_chunks
-from probeflow_eval.run.config import canonical_spec
-from probeflow_eval.run.rundir import labels_of, read_run
+from probeflow_eval._io import OutputError, check_outputs, make_dir, write_bytes, write_text
+from probeflow_eval.run.chunks import CHUNKS, ChunkSet, read_chunk_files, with_chunks
+from probeflow_eval.run.config import SolverChoice, _check_solvers, canonical_spec
+from probeflow_eval.run.records import EpisodeRecord
+from probeflow_eval.run.rundir import labels_of, pinned_policy, read_run
 from probeflow_eval.solvers import Solver, make_solver
 
 DEFAULT_REFERENCE = "euler:n=200"
@@ -127,27 +131,90 @@ def _quantile(values: np.ndarray, q: float) -> float:
     return float(np.quantile(values, q)) if len(values) else math.nan
 
 
-def select_chunks(chunks: ChunkSet, seeds: Sequence[int] | None = None, source_solver: str | None = None) -> ChunkSet:
-    """The chunks recorded under ``seeds`` (all if None) and under ``source_solver`` (any if None)."""
-    spec = canonical_spec(source_solver) if source_solver else None
-    keep = [i for i, rec in enumerate(chunks.source)
-            if (seeds is None or rec.seed in seeds) and (spec is None or rec.solver == spec)]
-    if not keep:
-        raise ValueError(f"no recorded chunks match seeds={list(seeds) if seeds else 'all'}, "
-                         f"recorded under={source_solver or 'any solver'}")
-    return chunks.subset(keep)
+def unique_seeds(seeds: Sequence[int] | None, flag: str = "--seeds") -> list[int] | None:
+    """``seeds`` as a list, or ValueError naming a seed given twice (it would weigh its chunks twice)."""
+    if seeds is None:
+        return None
+    twice = sorted({s for s in seeds if list(seeds).count(s) > 1})
+    if twice:
+        raise ValueError(f"{flag} names seed(s) {', '.join(map(str, twice))} more than once; give each seed once")
+    return list(seeds)
+
+
+@dataclasses.dataclass
+class RecordedRun:
+    """A run's manifest, pinned policy and the records that have chunk files: read once and cheaply (no chunk
+    file is opened, no model loaded), so seeds and solvers are checked before any replay."""
+
+    path: Path
+    manifest: dict[str, Any]
+    policy_spec: str
+    records: list[EpisodeRecord]
+
+    @classmethod
+    def open(cls, run: Path) -> RecordedRun:
+        manifest, records = read_run(run)
+        return cls(Path(run), manifest, pinned_policy(manifest, Path(run)), with_chunks(Path(run), records))
+
+    def seeds(self, source_solver: str | None = None) -> list[int]:
+        return sorted({r.seed for r in self._recorded_under(source_solver)})
+
+    def _recorded_under(self, source_solver: str | None) -> list[EpisodeRecord]:
+        spec = canonical_spec(source_solver) if source_solver else None
+        found = [r for r in self.records if spec is None or r.solver == spec]
+        if not found:
+            solvers = ", ".join(sorted({r.solver for r in self.records}))
+            raise ValueError(f"--recorded-under {source_solver}: {self.path} recorded no chunks under {spec}; "
+                             f"it recorded chunks under: {solvers}")
+        return found
+
+    def select(self, seeds: Sequence[int] | None = None, source_solver: str | None = None,
+               flag: str = "--seeds") -> list[EpisodeRecord]:
+        """The records of ``seeds`` (all if None) recorded under ``source_solver`` (any if None); ValueError
+        naming the seeds that have chunks when one asked for has none."""
+        pool = self._recorded_under(source_solver)
+        seeds = unique_seeds(seeds, flag)
+        have = sorted({r.seed for r in pool})
+        absent = sorted(set(seeds or ()) - set(have))
+        if absent:
+            under = f" under {canonical_spec(source_solver)}" if source_solver else ""
+            raise ValueError(f"{flag}: no recorded chunks{under} for seed(s) {', '.join(map(str, absent))}; "
+                             f"{self.path} has chunks for seeds {', '.join(map(str, have))}")
+        return [r for r in pool if seeds is None or r.seed in seeds]
+
+    def replay(self, seeds: Sequence[int] | None = None, source_solver: str | None = None,
+               max_chunks: int | None = None, flag: str = "--seeds") -> Replay:
+        chunks = read_chunk_files(self.path, self.select(seeds, source_solver, flag))
+        if max_chunks is not None and len(chunks) > max_chunks:
+            chunks = chunks.subset(list(range(max_chunks)))
+        return Replay(self.policy, chunks)
+
+    @functools.cached_property
+    def policy(self) -> Any:
+        """The pinned policy, loaded once, fed the run's suite (a LeRobot policy needs it to map observations)."""
+        from probeflow_eval.policies import load_policy
+
+        return load_policy(self.policy_spec, device="cpu", suite=self.manifest["config"].get("suite"))
 
 
 def load_replay(run: Path, seeds: Sequence[int] | None = None, source_solver: str | None = None,
                 max_chunks: int | None = None) -> tuple[Replay, dict[str, Any]]:
-    from probeflow_eval.policies import load_policy
+    recorded = RecordedRun.open(run)
+    return recorded.replay(seeds, source_solver, max_chunks), recorded.manifest
 
-    manifest, records = read_run(run)
-    chunks = select_chunks(read_chunks(run, records), seeds, source_solver)
-    if max_chunks is not None and len(chunks) > max_chunks:
-        chunks = chunks.subset(list(range(max_chunks)))
-    policy = load_policy(manifest["config"]["policy"], device="cpu")
-    return Replay(policy, chunks), manifest
+
+def check_request(solvers: Sequence[str], reference: str, tolerance: float, seeds: Sequence[int] | None,
+                  max_chunks: int | None) -> list[SolverChoice]:
+    """Everything about a fidelity request that can be checked without the run: one line each, before any work."""
+    if not tolerance > 0:
+        raise ValueError(f"--tolerance must be > 0, got {tolerance}")
+    if max_chunks is not None and max_chunks < 1:
+        raise ValueError(f"--max-chunks must be >= 1, got {max_chunks}")
+    make_solver(reference)
+    unique_seeds(seeds)
+    choices = tuple(SolverChoice.parse(s) for s in solvers)
+    _check_solvers(choices)  # one solver in two spellings would be two rows of one measurement
+    return list(choices)
 
 
 def fidelity(run: Path, solvers: Sequence[str], *, reference: str = DEFAULT_REFERENCE,
@@ -156,19 +223,18 @@ def fidelity(run: Path, solvers: Sequence[str], *, reference: str = DEFAULT_REFE
     """Every solver's chunk error against ``reference``, NFE and batch-1 ms, plus the per-chunk Euler oracle."""
     from probeflow_eval.policies import set_single_thread
 
-    if not tolerance > 0:
-        raise ValueError(f"--tolerance must be > 0, got {tolerance}")
-    set_single_thread()  # ms are one-thread latencies, as in runs; tiny batched ops gain nothing from more threads
     started = time.perf_counter()
-    resolved = [(label, make_solver(label)) for label in solvers]
-    replay, manifest = load_replay(Path(run), seeds, source_solver, max_chunks)
+    choices = check_request(solvers, reference, tolerance, seeds, max_chunks)
+    recorded = RecordedRun.open(Path(run))
+    set_single_thread()  # ms are one-thread latencies, as in runs; tiny batched ops gain nothing from more threads
+    replay = recorded.replay(seeds, source_solver, max_chunks)
     ref = replay.solve(make_solver(reference))[0]
     rows = []
-    for label, solver in resolved:
-        x1, nfe, _ = replay.solve(solver)
+    for choice in choices:
+        x1, nfe, _ = replay.solve(choice.solver)
         err = rms_error(x1, ref)
-        ms = replay.time_b1(solver, time_sample)
-        rows.append(SolverFidelity(label, solver.spec, solver.name, len(err), float(nfe.double().mean()),
+        ms = replay.time_b1(choice.solver, time_sample)
+        rows.append(SolverFidelity(choice.label, choice.spec, choice.solver.name, len(err), float(nfe.double().mean()),
                                    float(err.mean()), _quantile(err, 0.5), _quantile(err, 0.95),
                                    float((err > tolerance).mean()), ms))
     errors = euler_errors(replay, ref)
@@ -198,8 +264,9 @@ def markdown(result: FidelityResult) -> str:
     return "\n".join(lines)
 
 
-def plot(result: FidelityResult, path: Path) -> Path | None:
-    """NFE against mean error, one curve per solver family, the oracle as the lower bound."""
+def plot_png(result: FidelityResult) -> bytes | None:
+    """NFE against mean error, one curve per solver family, the oracle as the lower bound: PNG bytes (None
+    without matplotlib), so the file goes through the one safe writer like every other output."""
     try:
         import matplotlib
 
@@ -223,9 +290,10 @@ def plot(result: FidelityResult, path: Path) -> Path | None:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120)
     plt.close(fig)
-    return path
+    return buffer.getvalue()
 
 
 def to_json(result: FidelityResult) -> dict[str, Any]:
@@ -241,3 +309,47 @@ def labels_for(run: Path) -> dict[str, str]:
     from probeflow_eval.run.rundir import read_manifest
 
     return labels_of(read_manifest(run))
+
+
+def report_paths(out: Path) -> tuple[Path, Path, Path]:
+    """``--out`` and the JSON and PNG written beside it. Only a .md name is taken: any other suffix would make
+    the JSON (``with_suffix``) the markdown itself, or hide it behind a name nobody asked for."""
+    out = Path(out)
+    if out.suffix != ".md":
+        raise OutputError(f"--out must name a markdown file ending in .md (the JSON and PNG go beside it), got {out}")
+    return out, out.with_suffix(".json"), out.with_suffix(".png")
+
+
+def run_inputs(run: Path) -> list[Path]:
+    """Every file of a run directory that fidelity reads, which no output may replace."""
+    from probeflow_eval.run.rundir import ARCHIVED, EPISODES, MANIFEST, REJECTED, SUMMARY
+
+    run = Path(run)
+    chunks = sorted(p for p in (run / CHUNKS).rglob("*") if p.is_file()) if (run / CHUNKS).is_dir() else []
+    return [run / name for name in (MANIFEST, SUMMARY, EPISODES, ARCHIVED, REJECTED)] + chunks
+
+
+def check_report(run: Path, out: Path, overwrite: bool = False) -> None:
+    """Refuse, before the replay, a report that would replace one of the run's files or (without ``overwrite``)
+    an existing file."""
+    md, js, png = report_paths(out)
+    try:
+        check_outputs([md, js, png], inputs=run_inputs(run), overwrite=overwrite)
+    except OutputError as err:
+        raise OutputError(f"{err} (--out {md} writes {js.name} and {png.name} beside it)") from None
+
+
+def write_report(result: FidelityResult, out: Path, command: str, overwrite: bool = False) -> list[Path]:
+    """The markdown (with its reproducing ``command``), its JSON and, with matplotlib, the PNG plot."""
+    from probeflow_eval._json import dumps
+
+    check_report(result.run, out, overwrite)
+    md, js, png = report_paths(out)
+    make_dir(md.parent)
+    figure = plot_png(result)
+    if figure is not None:
+        write_bytes(png, figure)
+    image = f"![NFE vs error]({png.name})\n\n" if figure else ""
+    write_text(md, f"# Offline fidelity\n\n{markdown(result)}\n\n{image}Made with `{command}`.\n")
+    write_text(js, dumps({**to_json(result), "command": command}, indent=2) + "\n")
+    return [md, js, *([png] if figure else [])]

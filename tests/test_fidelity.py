@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -154,7 +155,7 @@ def test_report_puts_offline_error_next_to_closed_loop_success(recorded, tmp_pat
 def test_chunk_files_keep_text_entries_per_chunk(tmp_path):
     from probeflow_eval.run.chunks import read_chunks, write_chunks
 
-    rec = _rec("euler:n=2", 0, True)
+    rec = dataclasses.replace(_rec("euler:n=2", 0, True), chunks=3)  # the record counts the file's 3 chunks
     inputs = [{"obs": {"state": torch.full((1, 3), float(i)), "task": [f"put it there {i}"]}, "x0": torch.zeros(1, 2, 2)}
               for i in range(3)]
     write_chunks(tmp_path, rec.key(), inputs)

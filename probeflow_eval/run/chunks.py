@@ -5,6 +5,10 @@ order, the tensors the policy's encoder received (``obs.<name>``, e.g. the norma
 index) and the initial noise ``x0``. Replaying ``encode(obs)`` and a solve from ``x0`` reproduces the chunk
 the run executed under the solver it ran, and gives what any other solver would have produced from the same
 closed-loop state and noise: offline fidelity without the simulator (``probeflow_eval.fidelity``).
+
+Files are read strictly (:func:`read_chunk_files`): a file that is not what ``run --record-chunks`` writes is
+named with what was expected and what was found (a ValueError), never replayed as it is or left to crash
+deep inside torch.
 """
 
 from __future__ import annotations
@@ -12,13 +16,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from probeflow_eval._io import make_dir, write_bytes
 from probeflow_eval.run.records import EpisodeRecord, RecordKey
 
 FORMAT = "probeflow-chunks/1"
@@ -32,8 +36,8 @@ def chunk_file(run_dir: Path, key: RecordKey) -> Path:
 
 
 def write_chunks(run_dir: Path, key: RecordKey, inputs: list[dict[str, Any]]) -> None:
-    """Store one episode's chunk inputs (``FlowPolicy.recorded_inputs``), atomically."""
-    from safetensors.torch import save_file
+    """Store one episode's chunk inputs (``FlowPolicy.recorded_inputs``), atomically, through the safe writer."""
+    from safetensors.torch import save
 
     if not inputs:
         return
@@ -44,10 +48,9 @@ def write_chunks(run_dir: Path, key: RecordKey, inputs: list[dict[str, Any]]) ->
     # other entries (a language-conditioned model's task text): per chunk, as JSON in the file's metadata
     text = {n: [c["obs"][n] for c in inputs] for n in names if not is_tensor[n]}
     path = chunk_file(run_dir, key)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"format": FORMAT, "key": json.dumps(list(key)), "obs_other": json.dumps(text)})
-    os.replace(tmp, path)
+    make_dir(path.parent)
+    metadata = {"format": FORMAT, "key": json.dumps(list(key)), "obs_other": json.dumps(text)}
+    write_bytes(path, save(tensors, metadata=metadata))
 
 
 @dataclasses.dataclass
@@ -69,29 +72,128 @@ class ChunkSet:
         return ChunkSet(obs, self.x0[rows], [self.source[i] for i in keep], [self.index[i] for i in keep])
 
 
+def with_chunks(run_dir: Path, records: Iterable[EpisodeRecord]) -> list[EpisodeRecord]:
+    """The records that have a chunk file. Records of chunks that should have one and do not are warned about
+    (a run recorded in part, files removed since); ValueError when no record has one."""
+    from probeflow_eval.run.rundir import warn
+
+    present, missing = [], []
+    for rec in records:
+        if chunk_file(run_dir, rec.key()).exists():
+            present.append(rec)
+        elif rec.chunks > 0:  # an episode that predicted no chunk has nothing to record
+            missing.append(rec)
+    if not present:
+        raise ValueError(f"{run_dir} has no recorded chunks; record them with `probeflow-eval run --record-chunks`")
+    if missing:
+        warn(f"{len(missing)} of {len(missing) + len(present)} episode records have no chunk file (e.g. "
+             f"{chunk_file(run_dir, missing[0].key())}); their chunks are left out")
+    return present
+
+
 def read_chunks(run_dir: Path, records: Iterable[EpisodeRecord]) -> ChunkSet:
-    """Every recorded chunk of ``records`` (episodes without a chunk file are skipped); ValueError if none."""
-    from safetensors.torch import load_file
+    """Every recorded chunk of ``records`` (those without a chunk file are warned about and left out)."""
+    return read_chunk_files(run_dir, with_chunks(run_dir, records))
 
-    from safetensors import safe_open
 
+def read_chunk_files(run_dir: Path, records: Iterable[EpisodeRecord]) -> ChunkSet:
+    """The chunks of ``records``, each of whose file must be there and hold what ``write_chunks`` writes, with
+    the same tensor names and per-chunk shapes in every file; the first bad file is a ValueError naming it."""
     obs: dict[str, list[Any]] = {}
     x0, source, index = [], [], []
+    first: _ChunkFile | None = None
     for rec in records:
-        path = chunk_file(run_dir, rec.key())
-        if not path.is_file():
-            continue
-        tensors = load_file(str(path))
-        for name, value in tensors.items():
-            if name.startswith("obs."):
-                obs.setdefault(name[4:], []).append(value)
-        with safe_open(str(path), "pt") as fh:
-            for name, values in json.loads((fh.metadata() or {}).get("obs_other", "{}")).items():
-                obs.setdefault(name, []).append(values)
-        x0.append(tensors["x0"])
-        source += [rec] * tensors["x0"].shape[0]
-        index += list(range(tensors["x0"].shape[0]))
+        found = _read_file(chunk_file(run_dir, rec.key()), rec)
+        if first is None:
+            first = found
+        _check_like(found, first)
+        for name, value in {**found.tensors, **found.other}.items():
+            obs.setdefault(name, []).append(value)
+        x0.append(found.x0)
+        source += [rec] * len(found.x0)
+        index += list(range(len(found.x0)))
     if not x0:
-        raise ValueError(f"{run_dir} has no recorded chunks; record them with `probeflow-eval run --record-chunks`")
-    stacked = {k: torch.cat(v) if isinstance(v[0], torch.Tensor) else [x for part in v for x in part] for k, v in obs.items()}
+        raise ValueError(f"{run_dir}: no chunk files to read")
+    stacked = {k: torch.cat(v) if isinstance(v[0], torch.Tensor) else [x for part in v for x in part]
+               for k, v in obs.items()}
     return ChunkSet(stacked, torch.cat(x0), source, index)
+
+
+@dataclasses.dataclass
+class _ChunkFile:
+    path: Path
+    x0: torch.Tensor  #: [n_chunks, horizon, action_dim]
+    tensors: dict[str, torch.Tensor]  #: encoder inputs by name, without "obs."
+    other: dict[str, list[Any]]  #: non-tensor encoder inputs, one per chunk
+
+
+def _bad(path: Path, expected: str, found: str) -> ValueError:
+    return ValueError(f"chunk file {path}: expected {expected}, found {found}")
+
+
+def _read_file(path: Path, rec: EpisodeRecord) -> _ChunkFile:
+    """One chunk file, checked against the record it belongs to."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), "pt") as fh:
+            meta = fh.metadata() or {}
+            tensors = {name: fh.get_tensor(name) for name in fh.keys()}
+    except SafetensorError as err:
+        raise _bad(path, f"a {FORMAT} safetensors file as `run --record-chunks` writes",
+                   f"an unreadable file ({err})") from None
+    if meta.get("format") != FORMAT:
+        raise _bad(path, f"format {FORMAT!r} in its metadata", f"{meta.get('format')!r}")
+    key = json.loads(json.dumps(list(rec.key())))
+    if _json(meta.get("key")) != key:
+        raise _bad(path, f"the key of its record {key}", f"{meta.get('key')}")
+    if "x0" not in tensors:
+        raise _bad(path, "a tensor 'x0' (the initial noise)", f"tensors {sorted(tensors)}")
+    x0 = tensors.pop("x0")
+    _check_tensor(path, "x0", x0)
+    # a solve that raised leaves its inputs recorded but no stats: the record of an episode that stopped on an
+    # exception counts one chunk fewer than its file (``failure``: a policy failure, in records that have it)
+    stopped = rec.error is not None or getattr(rec, "failure", None) is not None
+    n = rec.chunks + 1 if stopped and len(x0) == rec.chunks + 1 else rec.chunks
+    if x0.ndim != 3 or len(x0) != n:
+        raise _bad(path, f"x0 of shape [{rec.chunks} chunks (the record's count), horizon, action_dim]",
+                   f"shape {list(x0.shape)}")
+    obs = {}
+    for name, value in tensors.items():
+        if not name.startswith("obs."):
+            raise _bad(path, "only 'x0' and 'obs.<name>' tensors", f"{name!r}")
+        _check_tensor(path, name, value, floating=False)
+        if value.ndim == 0 or len(value) != n:
+            raise _bad(path, f"{name} with one row per chunk ({n})", f"shape {list(value.shape)}")
+        obs[name[4:]] = value
+    other = _json(meta.get("obs_other", "{}"))
+    if not isinstance(other, dict) or any(not isinstance(v, list) or len(v) != n for v in other.values()):
+        raise _bad(path, f"'obs_other' metadata mapping names to lists of {n} entries", f"{meta.get('obs_other')!r}")
+    keep = slice(0, rec.chunks)
+    return _ChunkFile(path, x0[keep], {k: v[keep] for k, v in obs.items()}, {k: v[keep] for k, v in other.items()})
+
+
+def _json(text: Any) -> Any:
+    try:
+        return json.loads(text) if isinstance(text, str) else None
+    except json.JSONDecodeError:
+        return None
+
+
+def _check_tensor(path: Path, name: str, value: torch.Tensor, floating: bool = True) -> None:
+    """x0 must be floating point; every floating tensor must be finite (integer inputs are task indices)."""
+    if floating and not value.is_floating_point():
+        raise _bad(path, f"{name} of a floating dtype", f"{value.dtype}")
+    if value.is_floating_point() and not torch.isfinite(value).all():
+        bad = int((~torch.isfinite(value)).sum())
+        raise _bad(path, f"finite values in {name}", f"{bad} NaN or infinite value(s)")
+
+
+def _check_like(found: _ChunkFile, first: _ChunkFile) -> None:
+    """Every file of one run has the same inputs, each of one per-chunk shape (the stacking needs it)."""
+    def shapes(f: _ChunkFile) -> dict[str, Any]:
+        return {"x0": list(f.x0.shape[1:]), **{f"obs.{k}": list(v.shape[1:]) for k, v in f.tensors.items()},
+                **{f"obs_other.{k}": "list" for k in f.other}}
+
+    if shapes(found) != shapes(first):
+        raise _bad(found.path, f"the per-chunk shapes of {first.path.name}: {shapes(first)}", f"{shapes(found)}")

@@ -7,6 +7,7 @@ Every file probeflow-eval writes goes through here, so four promises hold everyw
   under the temporary name either; appends and locks open with ``O_NOFOLLOW``.
 - **A reader never sees half a file.** Whole files are written to the temporary file and renamed over the
   target (atomic on POSIX); a failed write removes its temporary file and leaves the old target as it was.
+  :func:`write_together` does the same for the files of one output (all written, then all renamed).
 - **Short writes are finished or raise.** ``os.write`` may write less than asked (a full disk, a signal);
   :func:`write_all` loops until everything is written and raises ``OSError(ENOSPC)`` when nothing more fits.
 - **Outputs are checked before the work** (:func:`check_outputs`): one that would replace an input of the
@@ -20,7 +21,7 @@ from __future__ import annotations
 import errno
 import os
 import secrets
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 _NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
@@ -52,7 +53,33 @@ def write_all(fd: int, data: bytes) -> None:
 
 def write_bytes(path: str | Path, data: bytes) -> Path:
     """Replace ``path`` with ``data`` atomically, through an exclusive temporary file beside it."""
-    path = refuse_link(path)
+    return write_together({path: data})[0]
+
+
+def write_together(files: Mapping[str | Path, bytes]) -> list[Path]:
+    """Replace several files so that a failure (a full disk mid-way) leaves every one of them as it was.
+
+    Each file is written whole to its own exclusive temporary file beside its target first; only once all
+    are written are they renamed into place, in the given order (renames need no space, so a full disk
+    cannot stop the second half). So a checkpoint's weights and config, or a report and its figures, never
+    end up half old and half new, and a failure leaves no temporary file.
+    """
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for path, data in files.items():
+            path = refuse_link(path)
+            staged.append((_stage(path, data), path))
+        for tmp, path in staged:
+            os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+        raise
+    return [path for _, path in staged]
+
+
+def _stage(path: Path, data: bytes) -> Path:
+    """``data`` in a new exclusive temporary file beside ``path``; nothing is left behind when that fails."""
     tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | _CLOEXEC, 0o644)
     try:
@@ -60,11 +87,10 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
             write_all(fd, data)
         finally:
             os.close(fd)
-        os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return path
+    return tmp
 
 
 def write_text(path: str | Path, text: str) -> Path:

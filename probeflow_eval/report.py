@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
 import shlex
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+from probeflow_eval._checks import is_int
+from probeflow_eval._io import OutputError, check_outputs, make_dir, write_text, write_together
 from probeflow_eval.aggregate import (
     SolverSummary,
     baseline_table,
@@ -51,18 +58,54 @@ def _labels(manifests: list[dict[str, Any]]) -> dict[str, str]:
 
 
 def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval report", plots: bool = True,
-                   fidelity: Path | None = None) -> Path:
+                   fidelity: Path | None = None, *, overwrite: bool = False) -> Path:
     """The report of ``run_dirs``; ``fidelity`` (a JSON written by ``probeflow-eval fidelity --out``) adds the
-    solvers' offline chunk errors next to their closed-loop success, with the rank correlation."""
+    solvers' offline chunk errors next to their closed-loop success, with the rank correlation.
+
+    Every input is read and checked first, then every output (the report and the PNGs beside it: refused when
+    one is a link, lies in a run directory, is the --fidelity file, or exists without ``overwrite``); only then
+    are the figures drawn, and all files are written together, so a failure leaves none of them half made.
+    """
+    out = Path(out)
     records, manifests = load_runs(run_dirs)
+    offline = read_fidelity(fidelity) if fidelity is not None else None
     labels = _labels(manifests)
     summaries = summarize(records, labels=labels, order=list(labels))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    figures, notes = _plots(records, summaries, out) if plots else ([], [])
+    figures, notes = _figure_plan(records, summaries, out) if plots else ([], [])
+    _check_report_outputs([out, *(f.path for f in figures)], run_dirs, fidelity, overwrite)
+    text = _markdown(run_dirs, out, title, records, manifests, summaries, fidelity, offline,
+                     [(f.caption, f.path) for f in figures], notes)
+    pngs = {f.path: _png(f) for f in figures}
+    make_dir(out.parent)
+    write_together({**pngs, out: text.encode()})
+    return out
+
+
+def _check_report_outputs(outputs: list[Path], run_dirs: list[Path], fidelity: Path | None, overwrite: bool) -> None:
+    """Nothing a report writes may replace what it reads: a run directory's files (the report never goes into
+    a run directory, which `run` owns) or the --fidelity JSON."""
+    from probeflow_eval.run.rundir import ARCHIVED, EPISODES, LOCK, MANIFEST, REJECTED, SUMMARY
+
+    inputs = [Path(run) / name for run in run_dirs for name in (MANIFEST, SUMMARY, EPISODES, ARCHIVED, REJECTED, LOCK)]
+    check_outputs(outputs, inputs=[*inputs, *([fidelity] if fidelity is not None else [])], overwrite=overwrite)
+    refuse_inside(outputs, run_dirs, "run directory")
+
+
+def refuse_inside(outputs: list[Path], directories: list[Path], what: str) -> None:
+    """OutputError for an output inside (or equal to) one of the input ``directories``."""
+    for out in outputs:
+        for directory in directories:
+            if Path(out).resolve().is_relative_to(Path(directory).resolve()):
+                raise OutputError(f"--out {out} is inside {directory}, a {what} this command reads; "
+                                  "write the report outside it")
+
+
+def _markdown(run_dirs: list[Path], out: Path, title: str, records: list[EpisodeRecord],
+              manifests: list[dict[str, Any]], summaries: list[SolverSummary], fidelity: Path | None,
+              offline: dict[str, Any] | None, figures: list[tuple[str, Path]], notes: list[str]) -> str:
     m0 = manifests[0]
     title_arg = "" if title == "probeflow-eval report" else f" --title {shlex.quote(title)}"
     similarity = similarity_table(summaries)
-    offline = _offline_section(summaries, fidelity) if fidelity is not None else []
     partition = _partition(m0['config']['suite'])
     lines = [
         f"# {title}",
@@ -92,7 +135,7 @@ def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval
         baseline_table(baselines(summaries, records)),
         "",
         *(["## ProbeFlow's probe similarity S and step allocation N", "", similarity, ""] if similarity else []),
-        *offline,
+        *(_offline_section(summaries, fidelity, offline) if offline is not None else []),
         *[f"![{name}]({path.name})" for name, path in figures],
         *([""] + notes if notes else []),
         "",
@@ -105,8 +148,7 @@ def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval
         + (f" --fidelity {fidelity}`" if fidelity is not None else "`"),
         "",
     ]
-    out.write_text("\n".join(lines))
-    return out
+    return "\n".join(lines)
 
 
 def _partition(suite: str) -> dict[str, list[str]]:
@@ -131,46 +173,95 @@ def _group_section(records: list[EpisodeRecord], summaries: list[SolverSummary],
             "over seeds.", "", table, ""]
 
 
-def _offline_section(summaries: list[SolverSummary], fidelity: Path) -> list[str]:
-    import json
+def read_fidelity(path: Path) -> dict[str, Any]:
+    """The JSON ``probeflow-eval fidelity --out`` writes, read and checked whole (every row, not only those of
+    solvers the runs share), so a bad file is refused before any report file is written. Returns its reference,
+    its chunk count and its rows by spec."""
+    def bad(why: str) -> ValueError:
+        return ValueError(f"--fidelity {path}: {why}; expected the JSON `probeflow-eval fidelity --out` writes")
 
     try:
-        data = json.loads(Path(fidelity).read_text())
-        offline = {row["spec"]: row for row in data["rows"]}
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"--fidelity {fidelity}: expected the JSON `probeflow-eval fidelity --out` writes ({err})") from None
-    table, rho_mean, rho_p95 = offline_vs_closed_loop(summaries, offline)
+        data = json.loads(Path(path).read_text())
+    except OSError as err:
+        raise bad(f"cannot read it ({err.strerror or err})") from None
+    except ValueError as err:  # not JSON, or not UTF-8
+        raise bad(f"not JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise bad(f"a JSON object is needed, got {type(data).__name__}")
+    if not isinstance(data.get("reference"), str):
+        raise bad(f"'reference' must be a solver spec, got {data.get('reference')!r}")
+    if not is_int(data.get("chunks")) or data["chunks"] < 0:
+        raise bad(f"'chunks' must be a count, got {data.get('chunks')!r}")
+    if not isinstance(data.get("rows"), list) or not data["rows"]:
+        raise bad(f"'rows' must be a non-empty list of solver rows, got {type(data.get('rows')).__name__}")
+    rows: dict[str, dict[str, Any]] = {}
+    for i, row in enumerate(data["rows"]):
+        if not isinstance(row, dict) or not isinstance(row.get("spec"), str):
+            raise bad(f"rows[{i}] must be an object with a solver 'spec'")
+        for key in ("error_mean", "error_p95"):
+            if not _is_number(row.get(key)):
+                raise bad(f"rows[{i}] ({row['spec']}): {key!r} must be a number, got {row.get(key)!r}")
+        if row["spec"] in rows:
+            raise bad(f"rows[{i}]: {row['spec']} has two rows")
+        rows[row["spec"]] = row
+    return {"reference": data["reference"], "chunks": data["chunks"], "rows": rows}
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _offline_section(summaries: list[SolverSummary], fidelity: Path | None, offline: dict[str, Any]) -> list[str]:
+    table, rho_mean, rho_p95 = offline_vs_closed_loop(summaries, offline["rows"])
     return ["## Offline chunk error against closed-loop success", "",
-            f"Offline errors from `{fidelity}` ({data['chunks']} recorded chunks, against `{data['reference']}`). "
+            f"Offline errors from `{fidelity}` ({offline['chunks']} recorded chunks, "
+            f"against `{offline['reference']}`). "
             f"Spearman's rank correlation of success with the mean error: {rho_mean:.2f}, with the p95 error: "
             f"{rho_p95:.2f} (negative: more error, less success).", "", table, ""]
 
 
-def _plots(records: list[EpisodeRecord], summaries: list[SolverSummary], out: Path) -> tuple[list[tuple[str, Path]], list[str]]:
-    """The figures (caption, path) and notes on figures left out; none without matplotlib (the `plots` extra)."""
+@dataclasses.dataclass(frozen=True)
+class _Figure:
+    """A figure the report will show: decided (and its path checked) before anything is drawn."""
+
+    caption: str
+    path: Path
+    draw: Callable[[Any], Any]  #: pyplot -> the figure
+
+
+def _figure_plan(records: list[EpisodeRecord], summaries: list[SolverSummary],
+                 out: Path) -> tuple[list[_Figure], list[str]]:
+    """The figures (none without matplotlib, the `plots` extra) and notes on figures left out; drawn later, so
+    their paths are checked with the report's before any work."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot  # noqa: F401  (drawn in _png; imported here so a broken install shows no figure)
     except ImportError:
         return [], []
-    made, notes = [_pareto_plot(plt, summaries, out)], []
+    def beside(suffix: str) -> Path:  # <report stem><suffix>.png, next to the report
+        return out.with_name(out.stem + suffix + ".png")
+
+    made = [_Figure("success vs NFE, per solver family", beside("_pareto"), partial(_pareto_plot, summaries=summaries))]
+    notes = []
     probe = [s for s in summaries if s.probed_chunks]
     if probe:
-        made.append(_probe_plot(plt, records, probe, out))
-        allocation = _allocation_plot(plt, records, probe[-1], out)
-        if allocation is None:
+        made.append(_Figure("ProbeFlow S and N histograms", beside("_probe"),
+                            partial(_probe_plot, records=records, probe=probe)))
+        shown = _allocation_episodes(records, probe[-1])
+        if not shown:
             notes.append(f"No step-allocation figure: `{probe[-1].label}` had no successful episode to show.")
         else:
-            made.append(allocation)
+            made.append(_Figure("step allocation along an episode", beside("_allocation"),
+                                partial(_allocation_plot, shown=shown, s=probe[-1])))
     sweep = _probe_dt_sweep(summaries)
     if sweep:
-        made.append(_probe_dt_plot(plt, sweep, out))
+        made.append(_Figure("probe_dt ablation", beside("_probe_dt"), partial(_probe_dt_plot, sweep=sweep)))
     return made, notes
 
 
-def _pareto_plot(plt: Any, summaries: list[SolverSummary], out: Path) -> tuple[str, Path]:
+def _pareto_plot(plt: Any, summaries: list[SolverSummary]) -> Any:
     """Success against NFE: fixed Euler as a curve over N, each other family's settings as its own curve,
     dominated settings hollow."""
     dominated = {b.summary.solver for b in baselines(summaries, []) if b.dominated}
@@ -194,10 +285,10 @@ def _pareto_plot(plt: Any, summaries: list[SolverSummary], out: Path) -> tuple[s
     ax.set_ylabel("success % (mean ± std over seeds)")
     ax.set_title("Success vs NFE (hollow: dominated)")
     ax.grid(alpha=0.3, which="both")
-    return _save(fig, out, "_pareto", "success vs NFE, per solver family")
+    return fig
 
 
-def _probe_plot(plt: Any, records: list[EpisodeRecord], probe: list[SolverSummary], out: Path) -> tuple[str, Path]:
+def _probe_plot(plt: Any, records: list[EpisodeRecord], probe: list[SolverSummary]) -> Any:
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
     for s in probe:
         sims = [x for r in records if r.solver == s.solver for x in r.chunk_similarity]
@@ -210,17 +301,20 @@ def _probe_plot(plt: Any, records: list[EpisodeRecord], probe: list[SolverSummar
     a1.legend(fontsize=7)
     a1.set_title("Probe dissimilarity")
     a2.set_title("Step allocation")
-    return _save(fig, out, "_probe", "ProbeFlow S and N histograms")
+    return fig
 
 
-def _allocation_plot(plt: Any, records: list[EpisodeRecord], s: SolverSummary, out: Path) -> tuple[str, Path] | None:
-    """The paper's Fig. 3: where along a successful episode ProbeFlow spends its steps (None: no success)."""
+def _allocation_episodes(records: list[EpisodeRecord], s: SolverSummary) -> dict[str, EpisodeRecord]:
+    """The first successful episode of each task under ``s`` (none: the figure is left out, and said)."""
     shown: dict[str, EpisodeRecord] = {}
     for r in records:
         if r.solver == s.solver and r.success and r.task not in shown and r.chunk_steps:
             shown[r.task] = r
-    if not shown:
-        return None
+    return shown
+
+
+def _allocation_plot(plt: Any, shown: dict[str, EpisodeRecord], s: SolverSummary) -> Any:
+    """The paper's Fig. 3: where along a successful episode ProbeFlow spends its steps."""
     fig, ax = plt.subplots(figsize=(7, 3))
     for task, r in list(shown.items())[:4]:
         ax.step(range(len(r.chunk_steps)), r.chunk_steps, where="post", label=f"{task} (seed {r.seed}, ep {r.episode})")
@@ -228,10 +322,10 @@ def _allocation_plot(plt: Any, records: list[EpisodeRecord], s: SolverSummary, o
     ax.set_ylabel("steps N")
     ax.set_title(f"Step allocation along an episode: {s.label}")
     ax.legend(fontsize=7)
-    return _save(fig, out, "_allocation", "step allocation along an episode")
+    return fig
 
 
-def _probe_dt_plot(plt: Any, sweep: list[tuple[float, SolverSummary]], out: Path) -> tuple[str, Path]:
+def _probe_dt_plot(plt: Any, sweep: list[tuple[float, SolverSummary]]) -> Any:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     xs = [x for x, _ in sweep]
     ax.plot(xs, [100 * s.success_mean for _, s in sweep], "o-", color="tab:blue", label="success %")
@@ -241,18 +335,21 @@ def _probe_dt_plot(plt: Any, sweep: list[tuple[float, SolverSummary]], out: Path
     ax2.plot(xs, [s.steps for _, s in sweep], "s--", color="tab:orange", label="avg steps N")
     ax2.set_ylabel("avg steps N", color="tab:orange")
     ax.set_title("Probe horizon ablation")
-    return _save(fig, out, "_probe_dt", "probe_dt ablation")
+    return fig
 
 
-def _save(fig: Any, out: Path, suffix: str, name: str) -> tuple[str, Path]:
-    """Save a figure as ``<report stem><suffix>.png`` beside the report; returns (caption, path)."""
+def _png(figure: _Figure) -> bytes:
+    """The figure drawn as PNG bytes, in memory: files are written by ``_io`` alone, never by savefig."""
     import matplotlib.pyplot as plt
 
-    path = out.with_name(out.stem + suffix + ".png")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return name, path
+    fig = figure.draw(plt)
+    try:
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=120)
+    finally:
+        plt.close(fig)
+    return buffer.getvalue()
 
 
 def _probe_dt_sweep(summaries: list[SolverSummary]) -> list[tuple[float, SolverSummary]]:
@@ -304,3 +401,16 @@ def expert_table(data_dirs: list[Path]) -> str:
     if made:
         lines += ["", "Collected with:", "", *made]
     return "\n".join(lines)
+
+
+def write_experts(data_dirs: list[Path], out: Path, *, overwrite: bool = False) -> Path:
+    """:func:`expert_table` as a markdown file; refused, before any dataset is read, when ``out`` is a link, lies
+    in one of the datasets, or exists without ``overwrite``."""
+    out = Path(out)
+    inputs = [p for root in data_dirs if Path(root).is_dir() for p in Path(root).iterdir()]
+    check_outputs([out], inputs=inputs, overwrite=overwrite)
+    refuse_inside([out], data_dirs, "dataset")
+    table = expert_table(data_dirs)
+    command = "probeflow-eval report experts " + " ".join(map(str, data_dirs)) + f" --out {out}"
+    make_dir(out.parent)
+    return write_text(out, f"# Expert success\n\n{table}\n\nMade with `{command}`.\n")

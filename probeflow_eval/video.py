@@ -2,21 +2,26 @@
 
 from __future__ import annotations
 
-import os
+import io
 from pathlib import Path
 
 import numpy as np
 
+from probeflow_eval._io import make_dir, write_bytes
+
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 20) -> Path:
-    """Write ``frames`` (uint8 H x W x 3) to ``path``, atomically."""
+    """Write ``frames`` (uint8 H x W x 3) to ``path``, atomically and never through a link.
+
+    The GIF is encoded in memory and handed to :func:`probeflow_eval._io.write_bytes`, so a full disk leaves
+    neither a half GIF nor a temporary file behind.
+    """
     from PIL import Image
 
     if not frames:
         raise ValueError(f"no frames to write to {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
-    tmp = path.with_name(path.name + ".tmp")
-    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    os.replace(tmp, path)
-    return path
+    buffer = io.BytesIO()
+    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    make_dir(Path(path).parent)
+    return write_bytes(path, buffer.getvalue())

@@ -16,6 +16,7 @@ from typing import Any
 import torch
 
 import probeflow_eval
+from probeflow_eval._io import OutputError, check_output_dir, check_outputs, make_dir, refuse_link, write_together
 from probeflow_eval.policies.flow_policy import FlowPolicy, SolverLike
 from probeflow_eval.policies.models import ModelConfig, ReferenceFlowModel, build_model
 from probeflow_eval.policies.normalizer import Normalizer
@@ -82,14 +83,16 @@ WEIGHT_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16":
 
 
 def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: PolicyConfig, path: str | Path,
-                weights_dtype: str = "float32") -> Path:
-    """Write ``model.safetensors`` and ``config.json`` into the directory ``path`` (created if needed).
+                weights_dtype: str = "float32", *, card: str | None = None) -> Path:
+    """Write ``model.safetensors`` and ``config.json`` (and ``card`` as MODEL_CARD.md) into the directory ``path``
+    (created if needed), together: a failure (a full disk) leaves whatever was there as it was, and no temporary
+    file. Links are refused (:mod:`probeflow_eval._io`).
 
     ``weights_dtype="float16"`` halves the file (for bundled checkpoints); the normaliser stays float32.
     """
     if weights_dtype not in WEIGHT_DTYPES:
         raise ValueError(f"weights_dtype must be one of {', '.join(WEIGHT_DTYPES)}, got {weights_dtype!r}")
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     if not isinstance(model, ReferenceFlowModel):
         raise ValueError(f"save_policy stores ReferenceFlowModel weights, got {type(model).__name__}")
@@ -101,20 +104,45 @@ def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: Polic
             f"(state {model.state_dim}, action {model.action_dim})"
         )
     path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
     dtype = WEIGHT_DTYPES[weights_dtype]
     tensors = {
         _MODEL_PREFIX + k: (v.to(dtype) if v.is_floating_point() else v).detach().cpu().contiguous()
         for k, v in model.state_dict().items()
     }
     tensors.update(normalizer.tensors())
-    tmp = path / (WEIGHTS + ".tmp")
-    save_file(tensors, str(tmp), metadata={"format": FORMAT})
-    os.replace(tmp, path / WEIGHTS)
-    tmp = path / (CONFIG + ".tmp")
-    tmp.write_text(json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path / CONFIG)
+    files = {path / WEIGHTS: save(tensors, metadata={"format": FORMAT})}
+    if card is not None:
+        files[path / CARD] = card.encode()
+    # config.json last: it is what makes the directory a checkpoint, so it lands once the rest is in place
+    files[path / CONFIG] = (json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n").encode()
+    make_dir(path)
+    write_together(files)
     return path
+
+
+def check_checkpoint_out(out: str | Path, *, overwrite: bool = False, source: Path | None = None,
+                         source_flag: str = "--policy", flag: str = "--out") -> None:
+    """Refuse, before any work, a checkpoint directory that cannot take a checkpoint: a link (or one of its
+    files a link), a file, a place that cannot be written, one already holding a checkpoint (without
+    ``overwrite``), or the command's own ``source`` (even with ``overwrite``: it is read while written)."""
+    out = refuse_link(out)
+    if source is not None and _same_dir(out, source):
+        raise OutputError(f"{flag} {out} is the source {source_flag} {source}; write to another directory")
+    if out.is_dir() and (out / CONFIG).exists() and not overwrite:
+        raise OutputError(f"{out} already holds a checkpoint ({CONFIG}); pass --overwrite to replace it, "
+                          f"or pick another {flag}")
+    check_output_dir(out, overwrite=True, flag=flag)
+    check_outputs([out / WEIGHTS, out / CARD, out / CONFIG], overwrite=True, flag=flag)
+
+
+def _same_dir(a: Path, b: Path) -> bool:
+    """Two spellings of one directory (``..``, links, bind mounts)."""
+    try:
+        if a.exists() and b.exists() and os.path.samefile(a, b):
+            return True
+    except OSError:
+        pass
+    return a.resolve() == Path(b).resolve()
 
 
 def read_policy_config(path_or_name: str | Path) -> PolicyConfig:
@@ -151,15 +179,23 @@ def load_checkpoint(path_or_name: str | Path, device: str | torch.device = "cpu"
     return model.to(device).eval(), normalizer, config
 
 
-def export_policy(path_or_name: str | Path, out: str | Path, weights_dtype: str = "float16") -> Path:
-    """Copy a checkpoint to ``out`` with its weights stored as ``weights_dtype`` (e.g. to bundle it)."""
-    model, normalizer, config = load_checkpoint(path_or_name)
+def export_policy(path_or_name: str | Path, out: str | Path, weights_dtype: str = "float16", *,
+                  overwrite: bool = False) -> Path:
+    """Copy a checkpoint to ``out`` with its weights stored as ``weights_dtype`` (e.g. to bundle it).
+
+    ``out`` is checked before the source is loaded (:func:`check_checkpoint_out`): never the source itself, and
+    an existing checkpoint there only with ``overwrite``. A MODEL_CARD.md already at ``out`` is kept (a bundled
+    policy's card carries its measured success table); else the source's card is copied.
+    """
+    if weights_dtype not in WEIGHT_DTYPES:
+        raise ValueError(f"weights_dtype must be one of {', '.join(WEIGHT_DTYPES)}, got {weights_dtype!r}")
+    source = resolve_checkpoint(path_or_name)
     out = Path(out)
-    saved = save_policy(model, normalizer, config, out, weights_dtype=weights_dtype)
-    card = resolve_checkpoint(path_or_name) / "MODEL_CARD.md"
-    if card.is_file() and not (out / "MODEL_CARD.md").exists():
-        (out / "MODEL_CARD.md").write_text(card.read_text())
-    return saved
+    check_checkpoint_out(out, overwrite=overwrite, source=source)
+    model, normalizer, config = load_checkpoint(source)
+    card = source / CARD
+    text = card.read_text() if card.is_file() and not (out / CARD).exists() else None
+    return save_policy(model, normalizer, config, out, weights_dtype=weights_dtype, card=text)
 
 
 def load_policy(

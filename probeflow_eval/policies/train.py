@@ -24,7 +24,7 @@ import torch.nn.functional as F
 import probeflow_eval
 from probeflow_eval._checks import is_int
 from probeflow_eval.data import DemoDataset, load_dataset
-from probeflow_eval.policies.checkpoint import CONFIG, PolicyConfig, check_device, save_policy
+from probeflow_eval.policies.checkpoint import PolicyConfig, check_checkpoint_out, check_device, save_policy
 from probeflow_eval.policies.models import ARCHITECTURES, EncoderConfig, ModelConfig, ReferenceFlowModel, build_model
 from probeflow_eval.policies.normalizer import Normalizer
 
@@ -245,12 +245,12 @@ def evaluate_loss(model: ReferenceFlowModel, data: Examples, horizon: int, seed:
 def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConfig, *, overwrite: bool = False) -> Path:
     """Train a reference flow policy on ``dataset_dir`` and save it as a checkpoint at ``out_dir``.
 
-    Refuses to replace an existing checkpoint at ``out_dir`` unless ``overwrite``.
+    Refuses, before training, an ``out_dir`` that cannot take the checkpoint (a link, a file, read-only, the
+    dataset itself) and one that already holds a checkpoint unless ``overwrite``.
     """
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
-    if not overwrite and (Path(out_dir) / CONFIG).exists():
-        raise ValueError(f"{out_dir} already holds a checkpoint; pick another output directory or overwrite it (--overwrite)")
+    check_checkpoint_out(out_dir, overwrite=overwrite, source=Path(dataset_dir), source_flag="--data")
     check_device(config.device)
     dataset = load_dataset(dataset_dir)
     tasks = select_tasks(dataset, config.tasks)
@@ -292,18 +292,11 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
         "episodes": episodes,
         "torch_threads": torch.get_num_threads(),
     }
-    policy_config = PolicyConfig(
-        model=model_config,
-        tasks=tasks,
-        n_action_steps=config.n_action_steps,
-        state_index=state_index,
-        train=config.to_dict(),
-        dataset=_dataset_summary(dataset, tasks),
-        training=summary,
-    )
-    path = save_policy(model.cpu(), normalizer, policy_config, out_dir)
-    _write_model_card(path, policy_config)
-    return path
+    policy_config = PolicyConfig(model=model_config, tasks=tasks, n_action_steps=config.n_action_steps,
+                                 state_index=state_index, train=config.to_dict(),
+                                 dataset=_dataset_summary(dataset, tasks), training=summary)
+    # the card goes with the weights and config, so a failed save leaves no card of a checkpoint that is not there
+    return save_policy(model.cpu(), normalizer, policy_config, out_dir, card=_model_card(Path(out_dir), policy_config))
 
 
 def _fit(model: ReferenceFlowModel, data: Examples, config: TrainConfig, device: torch.device) -> float:
@@ -347,7 +340,7 @@ def _dataset_summary(dataset: DemoDataset, tasks: tuple[str, ...]) -> dict[str, 
     return summary
 
 
-def _write_model_card(path: Path, config: PolicyConfig) -> None:
+def _model_card(path: Path, config: PolicyConfig) -> str:
     train, training = config.train or {}, config.training or {}
     lines = [
         f"# {path.name}",
@@ -375,7 +368,7 @@ def _write_model_card(path: Path, config: PolicyConfig) -> None:
         "Not measured yet: run `probeflow-eval` evaluation on this checkpoint and paste the table here.",
         "",
     ]
-    (path / "MODEL_CARD.md").write_text("\n".join(lines))
+    return "\n".join(lines)
 
 
 def _reproduce_command(train: dict[str, Any], data: str | None, out: Path) -> str:

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 import os
+import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from probeflow_eval._io import make_dir, write_bytes, write_text
 
 FORMAT = "probeflow-demos/1"
 
@@ -51,32 +57,54 @@ class DemoDataset:
         return int(self.meta["action_dim"])
 
 
+#: Every member of a task's .npz is stamped with this time, so one collection always gives the same bytes
+#: (``np.savez_compressed`` stamps the wall clock): a resumed dataset is byte-identical to an uninterrupted one.
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def task_demos_bytes(demos: TaskDemos) -> bytes:
+    """The ``.npz`` of one task, in memory: what ``np.savez_compressed`` writes, with fixed timestamps."""
+    arrays = {
+        "state": demos.state.astype(np.float32),
+        "action": demos.action.astype(np.float32),
+        "episode_ends": demos.episode_ends.astype(np.int64),
+        "success": demos.success.astype(bool),
+        "mode": demos.mode.astype(np.int64),
+        "seed": demos.seed.astype(np.int64),
+    }
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, array in arrays.items():
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME), member.getvalue(),
+                        compress_type=zipfile.ZIP_DEFLATED)
+    return out.getvalue()
+
+
 def write_task_demos(root: str | Path, demos: TaskDemos) -> Path:
     """Write one task atomically (a crash never leaves a half-written file under the final name)."""
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    path = root / f"{demos.task}.npz"
-    tmp = path.with_suffix(".npz.tmp")
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(
-            fh,
-            state=demos.state.astype(np.float32),
-            action=demos.action.astype(np.float32),
-            episode_ends=demos.episode_ends.astype(np.int64),
-            success=demos.success.astype(bool),
-            mode=demos.mode.astype(np.int64),
-            seed=demos.seed.astype(np.int64),
-        )
-    os.replace(tmp, path)
-    return path
+    path = make_dir(root) / f"{demos.task}.npz"
+    with _naming(path):
+        return write_bytes(path, task_demos_bytes(demos))
 
 
 def write_meta(root: str | Path, meta: dict[str, Any]) -> Path:
+    """Write ``meta.json``: a collection writes it last, so a directory holding it is a complete dataset."""
     path = Path(root) / "meta.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"format": FORMAT, **meta}, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-    return path
+    with _naming(path):
+        return write_text(path, json.dumps({"format": FORMAT, **meta}, indent=2, sort_keys=True) + "\n")
+
+
+@contextlib.contextmanager
+def _naming(path: Path) -> Iterator[None]:
+    """A disk error that names no file (``os.write``'s ENOSPC) names ``path``, so its one line says where."""
+    try:
+        yield
+    except OSError as err:
+        if err.filename is None and err.errno is not None:
+            raise OSError(err.errno, err.strerror or os.strerror(err.errno), str(path)) from None
+        raise
 
 
 def load_dataset(root: str | Path) -> DemoDataset:

@@ -167,19 +167,29 @@ def collect_command(
     first_scene: int = typer.Option(0, "--first-scene", help="scene of the first demo; LIBERO: 10 holds out the "
                                     "init states 0-9 that evaluation episodes 0-9 use"),
     workers: int = typer.Option(1, "--workers", help="tasks collected in parallel processes (the data do not depend on it)"),
-    out: Path = typer.Option(..., "--out", help="dataset directory to write"),
+    out: Path = typer.Option(..., "--out", help="dataset directory to write; rerunning the command on an unfinished "
+                             "one (no meta.json) keeps its finished tasks"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a dataset already at --out, or start an "
+                                   "unfinished one over"),
 ) -> None:
-    """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json)."""
+    """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json).
+
+    Ctrl-C or SIGTERM stops it within seconds (exit 130 / 143), keeping the tasks already written."""
     import shlex
 
-    from probeflow_eval.collect import CollectConfig, collect
+    from probeflow_eval.collect import CollectConfig, CollectInterrupted, collect
     from probeflow_eval.envs import resolve_tasks
 
     config = CollectConfig(suite, tuple(resolve_tasks(suite, tasks)), episodes, style, seed, max_steps, first_scene)
     command = " ".join(shlex.quote(str(a)) for a in (
         "probeflow-eval", "collect", "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--style", style,
         "--seed", seed, "--max-steps", max_steps, "--first-scene", first_scene, "--out", out))
-    rates = collect(config, out, command=command, workers=workers)
+    try:
+        rates = collect(config, out, command=command, workers=workers, overwrite=overwrite)
+    except CollectInterrupted as stop:
+        resume = command + (f" --workers {workers}" if workers > 1 else "")
+        typer.echo(f"{stop}; resume with: {resume}", err=True)
+        raise typer.Exit(stop.exit_code) from None
     Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
 
 
@@ -195,11 +205,12 @@ def report_markdown_command(
     title: str = typer.Option("probeflow-eval report", "--title"),
     fidelity: Path | None = typer.Option(None, "--fidelity", help="JSON from `probeflow-eval fidelity --out`: adds "
                                          "offline chunk error next to closed-loop success, with the rank correlation"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a report (and its PNGs) already at --out"),
 ) -> None:
     """Paper-style tables (and plots, with the `plots` extra) from stored results only."""
     from probeflow_eval.report import write_markdown
 
-    path = write_markdown(list(runs), out, title=title, fidelity=fidelity)
+    path = write_markdown(list(runs), out, title=title, fidelity=fidelity, overwrite=overwrite)
     typer.echo(f"wrote {path}")
 
 
@@ -208,18 +219,15 @@ def report_markdown_command(
 def report_experts_command(
     data: list[Path] = typer.Argument(..., help="demonstration dataset directories written by `probeflow-eval collect`"),
     out: Path | None = typer.Option(None, "--out", help="markdown file to write (default: print)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a file already at --out"),
 ) -> None:
     """Expert success per task, and per mode for multimodal styles, from stored demonstrations."""
-    from probeflow_eval.report import expert_table
+    from probeflow_eval.report import expert_table, write_experts
 
-    table = expert_table(list(data))
     if out is None:
-        typer.echo(table)
+        typer.echo(expert_table(list(data)))
         return
-    out.parent.mkdir(parents=True, exist_ok=True)
-    command = "probeflow-eval report experts " + " ".join(map(str, data)) + f" --out {out}"
-    out.write_text(f"# Expert success\n\n{table}\n\nMade with `{command}`.\n")
-    typer.echo(f"wrote {out}")
+    typer.echo(f"wrote {write_experts(list(data), out, overwrite=overwrite)}")
 
 
 @app.command("export")
@@ -228,11 +236,12 @@ def export_command(
     policy: str = typer.Option(..., "--policy", help="checkpoint directory or bundled name"),
     out: Path = typer.Option(..., "--out", help="directory to write (e.g. policies/<name> to bundle it)"),
     dtype: str = typer.Option("float16", "--dtype", help="storage dtype of the weights: float32, float16, bfloat16"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out (never the source)"),
 ) -> None:
     """Copy a checkpoint with its weights stored in a smaller dtype (bundled policies use float16)."""
     from probeflow_eval.policies import export_policy
 
-    path = export_policy(policy, out, weights_dtype=dtype)
+    path = export_policy(policy, out, weights_dtype=dtype, overwrite=overwrite)
     size = sum(f.stat().st_size for f in path.iterdir()) / 1e6
     Console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
@@ -342,13 +351,21 @@ def _config_from_manifest(path: Path, options: dict[str, object]) -> object:
         data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as err:
         raise ValueError(f"--config {path}: cannot read a manifest.json ({err})") from None
-    return RunConfig.from_json(data.get("config") if isinstance(data, dict) else None)
+    config = RunConfig.from_json(data.get("config") if isinstance(data, dict) else None)
+    if isinstance(data.get("policy_pin"), dict):  # the same checkpoint, or refused
+        from probeflow_eval.policies import check_pin, pin_policy
+
+        check_pin(data["policy_pin"], now=pin_policy(config.policy), what=f"the run of --config {path}")
+    return config
 
 
 def _execute(options: dict[str, object], out: Path, workers: int, backend: str, manifest: Path | None = None) -> None:
-    """Resolve everything, then evaluate; bad input is one stderr line and exit 2, with nothing written."""
+    """Resolve everything, then evaluate; bad input is one stderr line and exit 2, with nothing written.
+
+    Episodes that stopped on machine errors: the table of the outcomes, then one line and exit 1.
+    """
     from probeflow_eval.aggregate import markdown_table, per_task_table
-    from probeflow_eval.run import DEFAULT_SOLVERS, RunConfig, RunInterrupted, evaluate, make_backend
+    from probeflow_eval.run import DEFAULT_SOLVERS, RunConfig, RunErrors, RunInterrupted, evaluate, make_backend
 
     if manifest is not None:
         config = _config_from_manifest(manifest, options)
@@ -360,6 +377,11 @@ def _execute(options: dict[str, object], out: Path, workers: int, backend: str, 
     except RunInterrupted as stop:
         typer.echo(f"{stop}; resume with: {config.command(out)}", err=True)
         raise typer.Exit(stop.exit_code) from None
+    except RunErrors as errors:
+        typer.echo(markdown_table(errors.summaries) + f"\n\nresults: {out}")
+        typer.echo(f"error: {' '.join(str(errors).split())}; fix the cause and rerun to retry them: "
+                   f"{config.command(out)}", err=True)
+        raise typer.Exit(EXIT_FAULT) from None
     typer.echo(markdown_table(summaries) + "\n\n" + per_task_table(summaries) + f"\n\nresults: {out}")
 
 
@@ -372,29 +394,28 @@ def fidelity_command(
     tolerance: float = typer.Option(0.02, "--tolerance", help="chunk RMS error (normalised actions) the oracle must meet"),
     seeds: str | None = typer.Option(None, "--seeds", help="only chunks recorded under these seeds (default: all)"),
     recorded_under: str | None = typer.Option(None, "--recorded-under", help="only chunks recorded under this solver"),
-    max_chunks: int | None = typer.Option(None, "--max-chunks", help="replay at most this many chunks"),
-    out: Path | None = typer.Option(None, "--out", help="markdown file to write (a PNG plot beside it); default: print"),
+    max_chunks: int | None = typer.Option(None, "--max-chunks", help="replay at most this many chunks (>= 1)"),
+    out: Path | None = typer.Option(None, "--out", help="markdown file (.md) to write, its JSON and PNG plot beside "
+                                    "it; default: print"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace files already at --out"),
 ) -> None:
     """Replay recorded chunks under any solvers, offline: error against a reference, NFE, ms, the Euler oracle."""
-    from probeflow_eval._json import dumps
-    from probeflow_eval.fidelity import fidelity, labels_for, markdown, plot, to_json
+    from probeflow_eval.fidelity import check_report, fidelity, labels_for, markdown, write_report
 
+    if out is not None:
+        check_report(run, out, overwrite)  # before the replay, which can take minutes
     specs = list(solver or ()) or list(labels_for(run).values())
     result = fidelity(run, specs, reference=reference, tolerance=tolerance, max_chunks=max_chunks,
                       seeds=None if seeds is None else _ints(seeds, "--seeds"), source_solver=recorded_under)
-    text = markdown(result)
     if out is None:
-        typer.echo(text)
+        typer.echo(markdown(result))
         return
-    out.parent.mkdir(parents=True, exist_ok=True)
-    figure = plot(result, out.with_suffix(".png"))
     command = " ".join(["probeflow-eval fidelity", str(run), *(f"--solver {s}" for s in solver or ()),
                         f"--reference {reference} --tolerance {tolerance:g}", *([f"--seeds {seeds}"] if seeds else []),
-                        *([f"--recorded-under {recorded_under}"] if recorded_under else []), f"--out {out}"])
-    out.write_text(f"# Offline fidelity\n\n{text}\n\n" + (f"![NFE vs error]({figure.name})\n\n" if figure else "")
-                   + f"Made with `{command}`.\n")
-    out.with_suffix(".json").write_text(dumps({**to_json(result), "command": command}, indent=2) + "\n")
-    typer.echo(f"wrote {out} and {out.with_suffix('.json')}")
+                        *([f"--recorded-under {recorded_under}"] if recorded_under else []),
+                        *([f"--max-chunks {max_chunks}"] if max_chunks is not None else []), f"--out {out}"])
+    written = write_report(result, out, command, overwrite)
+    typer.echo(f"wrote {' and '.join(map(str, written[:2]))}")
 
 
 @app.command("calibrate")

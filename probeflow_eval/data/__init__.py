@@ -4,6 +4,9 @@ On-disk layout of a dataset directory::
 
     meta.json              {"format": "probeflow-demos/1", "suite": ..., "tasks": [...], "state_dim": S,
                             "action_dim": A, "multimodality": {...}, "command": ..., "created": ...}
+                           written last: a directory holding it is a complete dataset
+    collect.json           written first by ``collect``: its config and each finished task's sha256, so an
+                           interrupted collection resumes (``probeflow_eval.collect``)
     <task>.npz             state        float32 [T, S]   observation["state"] at every step
                            action       float32 [T, A]   the expert's action at that step (already clipped)
                            episode_ends int64   [E]      exclusive end index of each episode in the T rows

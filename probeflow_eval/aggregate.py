@@ -1,23 +1,26 @@
-"""Every statistic a report shows, computed from typed episode records; reports only format these.
+"""Every statistic a report shows, computed from typed episode records into result objects; ``tables`` words
+them and reports only lay them out.
 
 Success is the mean +- std over seeds of each seed's success rate (pooling its tasks and episodes), with a
 Wilson 95% interval on all episodes pooled. Records of machine errors (``probeflow_eval.errors``) are no
-outcomes: every statistic leaves them out, and a summary only counts them. Steps, NFE, calls and latencies are per-chunk means over every
-chunk of every episode (episodes weigh by their chunk count); latency percentiles are over episodes' means.
+outcomes: every statistic leaves them out, and a summary only counts them. Steps, NFE, calls and latencies are
+per-chunk means over every chunk of every episode (episodes weigh by their chunk count); latency percentiles are
+over episodes' means.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:  # records are duck-typed here, so aggregation never imports the run layer
-    from probeflow_eval.run.records import EpisodeRecord
+from probeflow_eval.data import TaskDemos
+from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.solvers import Solver, make_solver
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,57 +130,6 @@ def _quantile(ordered: list[float], p: float) -> float:
     return ordered[min(len(ordered) - 1, int(p * len(ordered)))] if ordered else math.nan
 
 
-# ------------------------------------------------------------------ tables
-def markdown_table(summaries: list[SolverSummary]) -> str:
-    """The paper's Table I layout plus NFE, sequential calls (where recorded) and the pooled 95% interval."""
-    calls = any(math.isfinite(s.calls) for s in summaries)
-    errors = any(s.errors for s in summaries)  # the column appears only when a machine error was recorded
-    lines = [
-        "| Method | Avg steps | NFE |" + (" Calls |" if calls else "") + " Encoder ms | Solver ms | Total ms "
-        "| Success % (mean ± std over seeds) | 95% CI |" + (" Errors (not counted) |" if errors else ""),
-        "|---|---:|---:|" + ("---:|" if calls else "") + "---:|---:|---:|---:|---:|" + ("---:|" if errors else ""),
-    ]
-    for s in summaries:
-        lo, hi = s.success_ci95
-        lines.append(
-            f"| `{s.label}` | {s.steps:.1f} | {s.nfe:.1f} |" + (f" {_or_dash(s.calls)} |" if calls else "")
-            + f" {s.encoder_ms:.2f} | {s.solver_ms:.2f} | {s.total_ms:.2f} "
-            f"| {100 * s.success_mean:.1f} ± {_std(s)} | {100 * lo:.0f}–{100 * hi:.0f} |"
-            + (f" {s.errors} |" if errors else "")
-        )
-    return "\n".join(lines)
-
-
-def _or_dash(value: float) -> str:
-    """A per-chunk mean, or "-" where it was not recorded (runs from before the field existed)."""
-    return f"{value:.1f}" if math.isfinite(value) else "-"
-
-
-#: more tasks than this and the per-task table turns: one row per task, one column per method
-_TASK_COLUMNS = 10
-
-
-def per_task_table(summaries: list[SolverSummary], partition: Mapping[str, Sequence[str]] | None = None) -> str:
-    """Success % per task and method, all seeds pooled; with many tasks, one row per task (grouped by
-    ``partition``'s groups where given, a Group column naming each)."""
-    tasks = sorted({t for s in summaries for t in s.per_task})
-    if len(tasks) <= _TASK_COLUMNS:
-        lines = ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
-        for s in summaries:
-            lines.append(f"| `{s.label}` | " + " | ".join(f"{100 * s.per_task.get(t, math.nan):.0f}" for t in tasks) + " |")
-        return "\n".join(lines)
-    group_of = {t: g for g, members in (partition or {}).items() for t in members}
-    rank = {g: i for i, g in enumerate(partition or {})}
-    tasks.sort(key=lambda t: (rank.get(group_of.get(t, ""), len(rank)), t))
-    grouped = bool(group_of)
-    lines = ["| Task |" + (" Group |" if grouped else "") + "".join(f" `{s.label}` |" for s in summaries),
-             "|---|" + ("---|" if grouped else "") + "---:|" * len(summaries)]
-    for t in tasks:
-        cells = "".join(f" {100 * s.per_task[t]:.0f} |" if t in s.per_task else " - |" for s in summaries)
-        lines.append(f"| {t} |" + (f" {group_of.get(t, '-')} |" if grouped else "") + cells)
-    return "\n".join(lines)
-
-
 # ------------------------------------------------------------------ task groups
 @dataclasses.dataclass(frozen=True)
 class GroupSummary:
@@ -215,44 +167,6 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
     return (float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else math.nan)
 
 
-def group_table(rows: list[GroupSummary], partition: Mapping[str, Sequence[str]], tasks: Iterable[str]) -> str:
-    """The group table; '' unless the records' tasks span two groups and some group pools two of them."""
-    present = set(tasks)
-    names = [g for g in partition if any(t in present for t in partition[g])]
-    if len(names) < 2 or len(present) <= len(names):
-        return ""
-    counts = {g: sum(t in present for t in partition[g]) for g in names}
-
-    def avg(pair: tuple[float, float]) -> str:
-        mean, std = pair
-        return f"{100 * mean:.1f} ± {100 * std:.1f}" if math.isfinite(std) else f"{100 * mean:.1f}"
-
-    head = "".join(f" {g.replace('_', ' ')} ({counts[g]}) |" for g in names)
-    lines = ["| Method |" + head + " Average, episode-weighted | Average, mean of groups |",
-             "|---|" + "---:|" * (len(names) + 2)]
-    for r in rows:
-        cells = "".join(f" {100 * r.groups[g]:.1f} |" if g in r.groups else " - |" for g in names)
-        lines.append(f"| `{r.label}` |{cells} {avg(r.episode_weighted)} | {avg(r.group_mean)} |")
-    return "\n".join(lines)
-
-
-def similarity_table(summaries: list[SolverSummary]) -> str:
-    """ProbeFlow's probe S quantiles and step allocation, for the solvers that probe; '' when none does."""
-    rows = [
-        f"| `{s.label}` | {s.probed_chunks} | {s.similarity_p5:.4f} | {s.similarity_p50:.4f} | {s.similarity_p95:.4f} | "
-        + ", ".join(f"N={n}: {100 * share:.0f}%" for n, share in s.step_share.items()) + " |"
-        for s in summaries if s.probed_chunks
-    ]
-    if not rows:
-        return ""
-    return "\n".join(["| Method | chunks | S p5 | S p50 | S p95 | N share |", "|---|---:|---:|---:|---:|---|", *rows])
-
-
-def _std(s: SolverSummary) -> str:
-    """The std over seeds, or "n/a" with one seed (a 0 there would read as a measured spread)."""
-    return f"{100 * s.success_std:.1f}" if s.seeds > 1 else "n/a (1 seed)"
-
-
 # ------------------------------------------------------------------ against the best fixed step count
 @dataclasses.dataclass(frozen=True)
 class Paired:
@@ -287,18 +201,26 @@ def mcnemar_exact(b: int, c: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
+@functools.cache  # tables sort by euler_steps: a spec is built once, not at every comparison
+def _solver(spec: str) -> Solver | None:
+    """The registry's solver of a stored spec; None for one this install cannot build (a run made elsewhere)."""
+    try:
+        return make_solver(spec)
+    except ValueError:
+        return None
+
+
 def family(spec: str) -> str:
-    """The registry name a spec belongs to (``euler``, ``probeflow``, ...): solvers of one family form a curve."""
-    return spec.split(":", 1)[0]
+    """The registry name a spec belongs to (``euler``, ``probeflow``, ...): solvers of one family form a curve.
+    A spec this install cannot build is a family of its own."""
+    solver = _solver(spec)
+    return solver.name if solver is not None else spec
 
 
 def euler_steps(spec: str) -> int | None:
     """N of a fixed Euler spec, None for any other solver."""
-    name, _, options = spec.partition(":")
-    if name != "euler":
-        return None
-    n = dict(o.split("=", 1) for o in options.split(",") if o).get("n", "10")
-    return int(n)
+    solver = _solver(spec)
+    return solver.n if solver is not None and solver.name == "euler" else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -332,46 +254,26 @@ def reference_solver(summaries: list[SolverSummary]) -> SolverSummary | None:
     return max(eulers, key=lambda s: euler_steps(s.solver)) if eulers else None
 
 
-def verdict(summaries: list[SolverSummary], records: list[EpisodeRecord]) -> str:
-    """One sentence: the cheapest schedule that reaches the reference's success, against the cheapest fixed Euler."""
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """The cheapest schedule that reaches the reference's success, against the cheapest fixed Euler that does."""
+
+    reference: SolverSummary | None  #: the most-step fixed Euler; None when the runs hold no fixed Euler
+    fixed: SolverSummary | None  #: the cheapest fixed Euler reaching the reference's 95% interval
+    adaptive: SolverSummary | None  #: the cheapest other schedule reaching it; None when none does
+    versus: Paired | None  #: ``adaptive`` against ``fixed``, when it reaches the success for fewer NFE
+
+
+def verdict(summaries: list[SolverSummary], records: list[EpisodeRecord]) -> Verdict:
     ref = reference_solver(summaries)
     if ref is None:
-        return "No fixed Euler in these runs, so no schedule can be compared with a fixed step count."
-    lo = ref.success_ci95[0]
-    reaching = sorted((s for s in summaries if s.success_mean >= lo), key=lambda s: (s.nfe, -s.success_mean))
-    fixed = [s for s in reaching if euler_steps(s.solver) is not None]
-    adaptive = [s for s in reaching if euler_steps(s.solver) is None]
-    head = (f"Reaching `{ref.label}`'s success ({100 * ref.success_mean:.1f}%, within its 95% interval, >= "
-            f"{100 * lo:.0f}%): the cheapest fixed step count is `{fixed[0].label}` at {fixed[0].nfe:.1f} NFE")
-    if not adaptive:
-        return head + "; no other schedule reaches it."
-    best = adaptive[0]
-    if best.nfe >= fixed[0].nfe:
-        return (head + f", and no other schedule reaches it for less (the cheapest, `{best.label}`, takes "
-                f"{best.nfe:.1f} NFE): fixed Euler wins here.")
-    test = paired(records, best.solver, fixed[0].solver)
-    return (head + f"; `{best.label}` reaches it at {best.nfe:.1f} NFE ({fixed[0].nfe / best.nfe:.2f}x fewer), "
-            f"{100 * test.difference:+.1f} points against `{fixed[0].label}` on the same {test.episodes} episodes "
-            f"(McNemar p = {test.p_value:.2g}): the adaptive schedule wins on NFE.")
-
-
-def baseline_table(rows: list[Baseline]) -> str:
-    lines = [
-        "| Method | NFE | Success % | 95% CI | cheapest Euler reaching it | Euler with <= its NFE | paired Δ (points) "
-        "| wins / losses | McNemar p | dominated |",
-        "|---|---:|---:|---:|---|---|---:|---:|---:|---|",
-    ]
-    for b in rows:
-        s, lo, hi = b.summary, *b.summary.success_ci95
-        cheapest = f"`{b.cheapest_euler.label}`" if b.cheapest_euler else "none"
-        if b.versus is None or b.euler_at_nfe is None:
-            vs = "none | | | "
-        else:
-            vs = (f"`{b.euler_at_nfe.label}` | {100 * b.versus.difference:+.1f} | {b.versus.a_only} / {b.versus.b_only} "
-                  f"| {b.versus.p_value:.2g}")
-        lines.append(f"| `{s.label}` | {s.nfe:.1f} | {100 * s.success_mean:.1f} | {100 * lo:.0f}–{100 * hi:.0f} | "
-                     f"{cheapest} | {vs} | {'yes' if b.dominated else ''} |")
-    return "\n".join(lines)
+        return Verdict(None, None, None, None)
+    reaching = sorted((s for s in summaries if s.success_mean >= ref.success_ci95[0]),
+                      key=lambda s: (s.nfe, -s.success_mean))
+    fixed = [s for s in reaching if euler_steps(s.solver) is not None][0]  # the reference reaches its own interval
+    adaptive = next((s for s in reaching if euler_steps(s.solver) is None), None)
+    cheaper = adaptive is not None and adaptive.nfe < fixed.nfe
+    return Verdict(ref, fixed, adaptive, paired(records, adaptive.solver, fixed.solver) if cheaper else None)
 
 
 # ------------------------------------------------------------------ offline error against closed-loop success
@@ -395,14 +297,93 @@ def spearman(xs: Sequence[float], ys: Sequence[float]) -> float:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def offline_vs_closed_loop(summaries: list[SolverSummary], offline: Mapping[str, Mapping[str, float]]) -> tuple[str, float, float]:
-    """A table of each solver's offline chunk error next to its closed-loop success, and Spearman's rho of
-    success against the mean and the p95 error (over the solvers present in both)."""
-    rows = [(s, offline[s.solver]) for s in summaries if s.solver in offline]
-    lines = ["| Method | NFE (closed loop) | offline error mean | offline error p95 | success % |",
-             "|---|---:|---:|---:|---:|"]
-    lines += [f"| `{s.label}` | {s.nfe:.1f} | {o['error_mean']:.4f} | {o['error_p95']:.4f} | {100 * s.success_mean:.1f} |"
-              for s, o in rows]
-    success = [s.success_mean for s, _ in rows]
-    return ("\n".join(lines), spearman([o["error_mean"] for _, o in rows], success),
-            spearman([o["error_p95"] for _, o in rows], success))
+@dataclasses.dataclass(frozen=True)
+class OfflineRow:
+    summary: SolverSummary
+    error_mean: float  #: offline chunk error against the fidelity reference
+    error_p95: float
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflineComparison:
+    """Each solver's offline chunk error next to its closed-loop success, and Spearman's rho of success against
+    the mean and the p95 error (over the solvers present in both)."""
+
+    rows: list[OfflineRow]
+    rho_mean: float
+    rho_p95: float
+
+
+def offline_vs_closed_loop(summaries: list[SolverSummary],
+                           offline: Mapping[str, Mapping[str, float]]) -> OfflineComparison:
+    rows = [OfflineRow(s, offline[s.solver]["error_mean"], offline[s.solver]["error_p95"])
+            for s in summaries if s.solver in offline]
+    success = [r.summary.success_mean for r in rows]
+    return OfflineComparison(rows, spearman([r.error_mean for r in rows], success),
+                             spearman([r.error_p95 for r in rows], success))
+
+
+# ------------------------------------------------------------------ what a report shows, computed once
+@dataclasses.dataclass(frozen=True)
+class Analysis:
+    """Every statistic of the markdown report: it lays these out and computes nothing."""
+
+    summaries: list[SolverSummary]
+    groups: list[GroupSummary]  #: by the suite's task groups (empty without a partition)
+    baselines: list[Baseline]
+    verdict: Verdict
+    offline: OfflineComparison | None  #: None without a fidelity file
+
+
+def analyze(records: list[EpisodeRecord], labels: Mapping[str, str], partition: Mapping[str, Sequence[str]],
+            offline: Mapping[str, Mapping[str, float]] | None = None) -> Analysis:
+    """The statistics of ``records``, methods in ``labels``' order; ``offline`` rows by spec, from a fidelity file."""
+    summaries = summarize(records, labels=labels, order=list(labels))
+    return Analysis(summaries, group_summaries(records, summaries, partition), baselines(summaries, records),
+                    verdict(summaries, records),
+                    offline_vs_closed_loop(summaries, offline) if offline is not None else None)
+
+
+# ------------------------------------------------------------------ the experts of demonstration datasets
+@dataclasses.dataclass(frozen=True)
+class ExpertTask:
+    task: str
+    successes: int
+    episodes: int
+    scenes: int  #: distinct env seeds (a multimodal expert shows each scene in every mode)
+    modes: dict[int, tuple[int, int]]  #: mode -> (successes, episodes)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertGroup:
+    group: str
+    tasks: int  #: tasks of the group the dataset holds
+    successes: int
+    episodes: int
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertSuccess:
+    """How often a dataset's expert succeeded: per task (and mode), per task group, and over all tasks."""
+
+    tasks: list[ExpertTask]
+    groups: list[ExpertGroup]  #: groups holding an episode, in the partition's order
+    successes: int
+    episodes: int
+
+
+def expert_success(tasks: Mapping[str, TaskDemos], partition: Mapping[str, Sequence[str]]) -> ExpertSuccess:
+    """Expert success of a dataset's ``tasks`` (task -> demos, in the dataset's order), grouped by ``partition``."""
+    rows = []
+    for task, demos in tasks.items():
+        modes = {int(m): (int(demos.success[demos.mode == m].sum()), int((demos.mode == m).sum()))
+                 for m in sorted(set(demos.mode.tolist()))}
+        scenes = len(set(demos.seed.tolist()))
+        rows.append(ExpertTask(task, int(demos.success.sum()), len(demos.success), scenes, modes))
+    by_task = {r.task: r for r in rows}
+    groups = []
+    for group, members in partition.items():
+        held = [by_task[t] for t in members if t in by_task]
+        if sum(r.episodes for r in held):
+            groups.append(ExpertGroup(group, len(held), sum(r.successes for r in held), sum(r.episodes for r in held)))
+    return ExpertSuccess(rows, groups, sum(r.successes for r in rows), sum(r.episodes for r in rows))

@@ -23,9 +23,9 @@ import numpy as np
 import torch
 
 from probeflow_eval._io import OutputError, check_outputs, make_dir, write_bytes, write_text
+from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.run.chunks import CHUNKS, ChunkSet, read_chunk_files, with_chunks
 from probeflow_eval.run.config import SolverChoice, _check_solvers, canonical_spec
-from probeflow_eval.run.records import EpisodeRecord
 from probeflow_eval.run.rundir import labels_of, pinned_policy, read_run
 from probeflow_eval.solvers import Solver, make_solver
 

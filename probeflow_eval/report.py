@@ -14,22 +14,26 @@ from typing import Any
 from probeflow_eval._checks import is_int
 from probeflow_eval._io import OutputError, check_outputs, make_dir, write_text, write_together
 from probeflow_eval.aggregate import (
+    Analysis,
+    OfflineComparison,
     SolverSummary,
-    baseline_table,
-    baselines,
+    analyze,
     euler_steps,
+    expert_success,
     family,
-    group_summaries,
+)
+from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.run.rundir import labels_of, read_run
+from probeflow_eval.tables import (
+    baseline_table,
+    expert_success_table,
     group_table,
     markdown_table,
-    offline_vs_closed_loop,
+    offline_table,
     per_task_table,
     similarity_table,
-    summarize,
-    verdict,
+    verdict_text,
 )
-from probeflow_eval.run.records import EpisodeRecord
-from probeflow_eval.run.rundir import labels_of, read_run
 
 
 def load_runs(run_dirs: list[Path]) -> tuple[list[EpisodeRecord], list[dict[str, Any]]]:
@@ -69,11 +73,11 @@ def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval
     out = Path(out)
     records, manifests = load_runs(run_dirs)
     offline = read_fidelity(fidelity) if fidelity is not None else None
-    labels = _labels(manifests)
-    summaries = summarize(records, labels=labels, order=list(labels))
-    figures, notes = _figure_plan(records, summaries, out) if plots else ([], [])
+    partition = _partition(manifests[0]["config"]["suite"])
+    stats = analyze(records, _labels(manifests), partition, offline["rows"] if offline is not None else None)
+    figures, notes = _figure_plan(records, stats, out) if plots else ([], [])
     _check_report_outputs([out, *(f.path for f in figures)], run_dirs, fidelity, overwrite)
-    text = _markdown(run_dirs, out, title, records, manifests, summaries, fidelity, offline,
+    text = _markdown(run_dirs, out, title, records, manifests, stats, partition, fidelity, offline,
                      [(f.caption, f.path) for f in figures], notes)
     pngs = {f.path: _png(f) for f in figures}
     make_dir(out.parent)
@@ -101,12 +105,13 @@ def refuse_inside(outputs: list[Path], directories: list[Path], what: str) -> No
 
 
 def _markdown(run_dirs: list[Path], out: Path, title: str, records: list[EpisodeRecord],
-              manifests: list[dict[str, Any]], summaries: list[SolverSummary], fidelity: Path | None,
-              offline: dict[str, Any] | None, figures: list[tuple[str, Path]], notes: list[str]) -> str:
+              manifests: list[dict[str, Any]], stats: Analysis, partition: dict[str, list[str]],
+              fidelity: Path | None, offline: dict[str, Any] | None, figures: list[tuple[str, Path]],
+              notes: list[str]) -> str:
     m0 = manifests[0]
     title_arg = "" if title == "probeflow-eval report" else f" --title {shlex.quote(title)}"
+    summaries = stats.summaries
     similarity = similarity_table(summaries)
-    partition = _partition(m0['config']['suite'])
     lines = [
         f"# {title}",
         "",
@@ -118,24 +123,24 @@ def _markdown(run_dirs: list[Path], out: Path, title: str, records: list[Episode
         "",
         markdown_table(summaries),
         "",
-        *_group_section(records, summaries, partition),
+        *_group_section(stats, partition, {r.task for r in records}),
         "## Per task (success %, all seeds pooled)",
         "",
         per_task_table(summaries, partition),
         "",
         "## Against the best fixed step count",
         "",
-        verdict(summaries, records),
+        verdict_text(stats.verdict),
         "",
         "For each method: the fewest-step fixed Euler whose success reaches the method's 95% interval, and the "
         "method against the fixed Euler that costs no more NFE, on the episodes both ran (same scenes and noise): "
         "the success difference, the episodes only one of them solved, and McNemar's exact test. Dominated: another "
         "method has no more NFE and no less success.",
         "",
-        baseline_table(baselines(summaries, records)),
+        baseline_table(stats.baselines),
         "",
         *(["## ProbeFlow's probe similarity S and step allocation N", "", similarity, ""] if similarity else []),
-        *(_offline_section(summaries, fidelity, offline) if offline is not None else []),
+        *(_offline_section(stats.offline, fidelity, offline) if stats.offline is not None else []),
         *[f"![{name}]({path.name})" for name, path in figures],
         *([""] + notes if notes else []),
         "",
@@ -161,9 +166,8 @@ def _partition(suite: str) -> dict[str, list[str]]:
         return {}
 
 
-def _group_section(records: list[EpisodeRecord], summaries: list[SolverSummary],
-                   partition: dict[str, list[str]]) -> list[str]:
-    table = group_table(group_summaries(records, summaries, partition), partition, {r.task for r in records})
+def _group_section(stats: Analysis, partition: dict[str, list[str]], tasks: set[str]) -> list[str]:
+    table = group_table(stats.groups, partition, tasks)
     if not table:
         return []
     return ["## By task group (success %)", "",
@@ -211,13 +215,12 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def _offline_section(summaries: list[SolverSummary], fidelity: Path | None, offline: dict[str, Any]) -> list[str]:
-    table, rho_mean, rho_p95 = offline_vs_closed_loop(summaries, offline["rows"])
+def _offline_section(comparison: OfflineComparison, fidelity: Path | None, offline: dict[str, Any]) -> list[str]:
     return ["## Offline chunk error against closed-loop success", "",
             f"Offline errors from `{fidelity}` ({offline['chunks']} recorded chunks, "
             f"against `{offline['reference']}`). "
-            f"Spearman's rank correlation of success with the mean error: {rho_mean:.2f}, with the p95 error: "
-            f"{rho_p95:.2f} (negative: more error, less success).", "", table, ""]
+            f"Spearman's rank correlation of success with the mean error: {comparison.rho_mean:.2f}, with the p95 "
+            f"error: {comparison.rho_p95:.2f} (negative: more error, less success).", "", offline_table(comparison), ""]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,8 +232,7 @@ class _Figure:
     draw: Callable[[Any], Any]  #: pyplot -> the figure
 
 
-def _figure_plan(records: list[EpisodeRecord], summaries: list[SolverSummary],
-                 out: Path) -> tuple[list[_Figure], list[str]]:
+def _figure_plan(records: list[EpisodeRecord], stats: Analysis, out: Path) -> tuple[list[_Figure], list[str]]:
     """The figures (none without matplotlib, the `plots` extra) and notes on figures left out; drawn later, so
     their paths are checked with the report's before any work."""
     try:
@@ -243,7 +245,10 @@ def _figure_plan(records: list[EpisodeRecord], summaries: list[SolverSummary],
     def beside(suffix: str) -> Path:  # <report stem><suffix>.png, next to the report
         return out.with_name(out.stem + suffix + ".png")
 
-    made = [_Figure("success vs NFE, per solver family", beside("_pareto"), partial(_pareto_plot, summaries=summaries))]
+    summaries = stats.summaries
+    dominated = {b.summary.solver for b in stats.baselines if b.dominated}
+    made = [_Figure("success vs NFE, per solver family", beside("_pareto"),
+                    partial(_pareto_plot, summaries=summaries, dominated=dominated))]
     notes = []
     probe = [s for s in summaries if s.probed_chunks]
     if probe:
@@ -261,10 +266,9 @@ def _figure_plan(records: list[EpisodeRecord], summaries: list[SolverSummary],
     return made, notes
 
 
-def _pareto_plot(plt: Any, summaries: list[SolverSummary]) -> Any:
+def _pareto_plot(plt: Any, summaries: list[SolverSummary], dominated: set[str]) -> Any:
     """Success against NFE: fixed Euler as a curve over N, each other family's settings as its own curve,
-    dominated settings hollow."""
-    dominated = {b.summary.solver for b in baselines(summaries, []) if b.dominated}
+    ``dominated`` settings (canonical specs) hollow."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
     families: dict[str, list[SolverSummary]] = {}
     for s in summaries:
@@ -374,33 +378,14 @@ def expert_table(data_dirs: list[Path]) -> str:
     """Expert success per task (and per mode for multimodal styles) of demonstration datasets, as markdown."""
     from probeflow_eval.data import load_dataset
 
-    lines = ["| dataset | style | task | scenes | " + "success | " + "per mode |", "|---|---|---|---:|---:|---|"]
-    made = []
+    rows, made = [], []
     for root in data_dirs:
         data = load_dataset(root)
         if data.meta.get("command"):
             made.append(f"- `{Path(root).name}`: `{data.meta['command']}` ({data.meta.get('seconds', '?')} s)")
-        style = data.meta.get("expert_style", "?")
-        total_ok = total = 0
-        for task, demos in data.tasks.items():
-            ok, n = int(demos.success.sum()), len(demos.success)
-            total_ok, total = total_ok + ok, total + n
-            modes = sorted(set(demos.mode.tolist()))
-            per_mode = ", ".join(
-                f"mode {m}: {int(demos.success[demos.mode == m].sum())}/{int((demos.mode == m).sum())}" for m in modes
-            ) if len(modes) > 1 else "-"
-            scenes = len(set(demos.seed.tolist()))  # one seed per scene (a multimodal expert shows each in every mode)
-            lines.append(f"| `{Path(root).name}` | `{style}` | {task} | {scenes} | {ok}/{n} ({100 * ok / n:.0f}%) | {per_mode} |")
-        for group, members in _partition(data.meta.get("suite", "")).items():
-            demos_in = [data.tasks[t] for t in members if t in data.tasks]
-            ok, n = sum(int(d.success.sum()) for d in demos_in), sum(len(d.success) for d in demos_in)
-            if n:
-                lines.append(f"| `{Path(root).name}` | `{style}` | **{group.replace('_', ' ')}** ({len(demos_in)} "
-                             f"tasks) | | {ok}/{n} ({100 * ok / n:.1f}%) | |")
-        lines.append(f"| `{Path(root).name}` | `{style}` | **all** | | **{total_ok}/{total} ({100 * total_ok / max(total, 1):.1f}%)** | |")
-    if made:
-        lines += ["", "Collected with:", "", *made]
-    return "\n".join(lines)
+        success = expert_success(data.tasks, _partition(data.meta.get("suite", "")))
+        rows.append((Path(root).name, data.meta.get("expert_style", "?"), success))
+    return "\n".join([expert_success_table(rows), *(["", "Collected with:", "", *made] if made else [])])
 
 
 def write_experts(data_dirs: list[Path], out: Path, *, overwrite: bool = False) -> Path:

@@ -1,4 +1,5 @@
-"""Aggregates over per-episode records: success over seeds, Wilson intervals, per-chunk means, the table."""
+"""Aggregates over per-episode records: success over seeds, Wilson intervals, per-chunk means, solver families,
+expert success; and the tables that word them."""
 
 from __future__ import annotations
 
@@ -7,8 +8,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from probeflow_eval.aggregate import group_summaries, group_table, markdown_table, per_task_table, summarize, wilson
-from probeflow_eval.run import EpisodeRecord
+from probeflow_eval.aggregate import euler_steps, expert_success, family, group_summaries, summarize, wilson
+from probeflow_eval.data import TaskDemos
+from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.tables import expert_success_table, group_table, markdown_table, per_task_table
 
 
 def record(seed: int, episode: int, success: bool, chunks: int = 2, nfe: float = 4.0, solver: str = "euler:n=4") -> EpisodeRecord:
@@ -66,3 +69,36 @@ def test_no_group_table_for_tasks_of_one_group_and_many_tasks_turn_the_task_tabl
     lines = table.splitlines()
     assert lines[0] == "| Task | Group | `euler:n=1` | `euler:n=2` |" and len(lines) == 2 + 12
     assert lines[2] == "| t00 | even | 100 | 100 |" and lines[-1] == "| t11 | odd | 0 | 0 |"  # grouped, in order
+
+
+@pytest.mark.parametrize("spec,name,n", [
+    ("euler", "euler", 10),  # the registry's default n, not a copy of it
+    ("euler:n=4", "euler", 4),
+    ("rk4:n=4", "rk4", None),
+    ("probe_table:s=0.99,n=5/3,probe_dt=0.5", "probe_table", None),  # an ``n`` of another solver is no Euler N
+    ("probeflow:epsilon=0.002", "probeflow", None),
+    ("nosuch:n=3", "nosuch:n=3", None),  # a solver this install cannot build: a family of its own, no Euler
+])
+def test_families_and_euler_steps_come_from_the_solver_registry(spec, name, n):
+    assert (family(spec), euler_steps(spec)) == (name, n)
+
+
+def demos(task: str, success: list[bool], mode: list[int], seed: list[int]) -> TaskDemos:
+    e = len(success)
+    return TaskDemos(task=task, state=np.zeros((e, 1), np.float32), action=np.zeros((e, 1), np.float32),
+                     episode_ends=np.arange(1, e + 1), success=np.array(success), mode=np.array(mode),
+                     seed=np.array(seed))
+
+
+def test_expert_success_per_task_mode_and_group_and_its_table():
+    tasks = {"e1": demos("e1", [True, False, True], [0, 1, 0], [0, 0, 1]), "h1": demos("h1", [False], [0], [3])}
+    e = expert_success(tasks, PARTITION)
+    assert [(t.task, t.successes, t.episodes, t.scenes) for t in e.tasks] == [("e1", 2, 3, 2), ("h1", 0, 1, 1)]
+    assert e.tasks[0].modes == {0: (2, 2), 1: (0, 1)} and (e.successes, e.episodes) == (2, 4)
+    assert [(g.group, g.tasks, g.successes, g.episodes) for g in e.groups] == [("easy", 1, 2, 3), ("hard", 1, 0, 1)]
+    lines = expert_success_table([("d", "two", e)]).splitlines()
+    assert lines[2:] == ["| `d` | `two` | e1 | 2 | 2/3 (67%) | mode 0: 2/2, mode 1: 0/1 |",
+                         "| `d` | `two` | h1 | 1 | 0/1 (0%) | - |",
+                         "| `d` | `two` | **easy** (1 tasks) | | 2/3 (66.7%) | |",
+                         "| `d` | `two` | **hard** (1 tasks) | | 0/1 (0.0%) | |",
+                         "| `d` | `two` | **all** | | **2/4 (50.0%)** | |"]

@@ -13,8 +13,9 @@ from typer.testing import CliRunner
 from probeflow_eval.aggregate import baselines, mcnemar_exact, paired, summarize, verdict
 from probeflow_eval.calibrate import fit_table
 from probeflow_eval.cli import app
-from probeflow_eval.run import EpisodeRecord
+from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.solvers import make_solver
+from probeflow_eval.tables import verdict_text
 
 
 @pytest.fixture(scope="module")
@@ -124,8 +125,24 @@ def test_baselines_and_the_verdict():
     rows = {b.summary.label: b for b in baselines(summaries, records)}
     assert rows["probeflow"].cheapest_euler.label == "euler:n=5" and rows["probeflow"].euler_at_nfe.label == "euler:n=1"
     assert rows["euler:n=50"].dominated is False and rows["euler:n=5"].dominated is True  # probeflow: 3 NFE, 87.5%
-    text = verdict(summaries, records)
+    v = verdict(summaries, records)
+    assert (v.reference.label, v.fixed.label, v.adaptive.label) == ("euler:n=50", "euler:n=5", "probeflow")
+    assert (v.versus.episodes, v.versus.a_only, v.versus.b_only) == (40, 1, 0)  # probeflow against euler:n=5
+    text = verdict_text(v)
     assert "cheapest fixed step count is `euler:n=5` at 5.0 NFE" in text and "1.67x fewer" in text
+
+
+def test_the_verdict_when_fixed_euler_wins_or_is_missing():
+    spec = make_solver("probeflow").spec
+    eulers = [_rec("euler:n=1", e, e < 20) for e in range(40)] + [_rec("euler:n=50", e, e < 36) for e in range(40)]
+    costly = [dataclasses.replace(_rec(spec, e, e < 36), nfe=60.0) for e in range(40)]
+    v = verdict(summarize(eulers + costly), eulers + costly)
+    assert v.adaptive.solver == spec and v.versus is None  # reaches the success, but for more NFE than euler:n=50
+    assert verdict_text(v).endswith("takes 60.0 NFE): fixed Euler wins here.")
+    v = verdict(summarize(eulers), eulers)
+    assert v.adaptive is None and verdict_text(v).endswith("; no other schedule reaches it.")
+    v = verdict(summarize(costly), costly)
+    assert v.reference is None and verdict_text(v).startswith("No fixed Euler in these runs")
 
 
 def test_spearman():

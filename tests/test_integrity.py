@@ -84,7 +84,7 @@ def test_unreadable_weights_and_an_unusable_device_are_refused_with_nothing_writ
 def test_error_records_are_in_no_rate_exit_1_and_are_rerun_on_resume(checkpoint, finished, tmp_path):
     """What a fault leaves (a write that failed, a worker that died twice): an error record. The table counts it
     apart, the run exits 1, and resuming reruns that episode to the record an unfaulted run has."""
-    from probeflow_eval.run import EpisodeRecord
+    from probeflow_eval.records import EpisodeRecord
     from probeflow_eval.run.rundir import read_run
 
     reference = outcomes(finished)
@@ -100,7 +100,8 @@ def test_error_records_are_in_no_rate_exit_1_and_are_rerun_on_resume(checkpoint,
     res = invoke(["report", "markdown", finished, "--out", tmp_path / "r.md"])
     assert res.exit_code == 0, res.output
     _, records = read_run(finished)
-    from probeflow_eval.aggregate import markdown_table, summarize
+    from probeflow_eval.aggregate import summarize
+    from probeflow_eval.tables import markdown_table
 
     summary = {s.solver: s for s in summarize(records)}[victim["solver"]]
     assert (summary.episodes, summary.errors) == (1, 1)  # one outcome left; the error counts in no rate

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 
 from probeflow_eval.cli import app
 from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
-from probeflow_eval.run import EpisodeRecord
+from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.solvers import make_solver
 
 EULER, PROBEFLOW = "euler:n=2", make_solver("probeflow").spec

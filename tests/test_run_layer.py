@@ -15,7 +15,8 @@ import pytest
 from typer.testing import CliRunner
 
 from probeflow_eval.cli import app
-from probeflow_eval.run import EpisodeRecord, RunConfig
+from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.run import RunConfig
 from probeflow_eval.solvers import make_solver
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,7 +225,8 @@ def test_no_import_cycle_in_the_package():
 
 def test_run_layer_functions_are_short():
     long = []
-    for path in [*(PACKAGE / "run").glob("*.py"), PACKAGE / "aggregate.py", PACKAGE / "report.py"]:
+    beside = ("records.py", "aggregate.py", "tables.py", "report.py")  # what the run layer writes and reads back
+    for path in [*(PACKAGE / "run").glob("*.py"), *(PACKAGE / name for name in beside)]:
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 60:
                 long.append(f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")

@@ -5,17 +5,18 @@
 ...                            solvers=["euler:n=10", "probeflow"], episodes=10, seeds="0,1,2")
 >>> summaries = evaluate(config, "runs/mine", workers=2)
 
-Modules, one concern each: ``config`` (what a run is, checked once), ``records`` (the per-episode record),
-``episode`` (one episode, no I/O), ``rundir`` (the on-disk format, the lock, resume), ``worker`` (units and
-the worker process), ``backends`` (serial, process pool, Ray), ``interrupt`` (Ctrl-C / SIGTERM), ``runner``
-(``evaluate``).
+Modules, one concern each: ``config`` (what a run is, checked once), ``episode`` (one episode, no I/O),
+``rundir`` (the on-disk format, the lock, resume), ``worker`` (units and the worker process), ``backends``
+(serial, process pool, Ray), ``interrupt`` (Ctrl-C / SIGTERM), ``runner`` (``evaluate``). The per-episode record
+it writes, ``EpisodeRecord``, lives below the run layer (``probeflow_eval.records``) so that aggregation and
+reports reach it without importing the run; it is handed on here for users.
 """
 
+from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.run.backends import BACKENDS, make_backend
 from probeflow_eval.run.config import DEFAULT_SOLVERS, RunConfig, SolverChoice
 from probeflow_eval.run.episode import EpisodeCancelled, episode_seed, run_episode
 from probeflow_eval.run.interrupt import RunInterrupted
-from probeflow_eval.run.records import EpisodeRecord
 from probeflow_eval.run.rundir import RunDir, RunDirInUse, read_run
 from probeflow_eval.run.runner import PreflightError, RunErrors, evaluate, preflight
 

@@ -12,9 +12,9 @@ import os
 from pathlib import Path
 from typing import Any
 
+from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt
-from probeflow_eval.run.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.worker import Emit, Unit, Worker, errored_records
 
 

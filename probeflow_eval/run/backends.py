@@ -20,10 +20,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
+from probeflow_eval.records import RecordKey
 from probeflow_eval.registry import Registry
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt
-from probeflow_eval.run.records import RecordKey
 from probeflow_eval.run.worker import Emit, Unit, Worker, errored_records, serve
 
 #: Seconds a stopping worker gets to cancel its episode and exit before it is killed.

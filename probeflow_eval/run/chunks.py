@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from probeflow_eval._io import make_dir, write_bytes
-from probeflow_eval.run.records import EpisodeRecord, RecordKey
+from probeflow_eval.records import EpisodeRecord, RecordKey
 
 FORMAT = "probeflow-chunks/1"
 CHUNKS = "chunks"

@@ -15,7 +15,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from probeflow_eval.errors import Cancelled, PolicyFailure, SimulationDiverged
-from probeflow_eval.run.records import EpisodeRecord
+from probeflow_eval.records import EpisodeRecord
 
 
 class ChunkStatsLike(Protocol):

@@ -44,8 +44,8 @@ from typing import Any
 
 from probeflow_eval._io import make_dir, open_append, open_lock, refuse_link, write_all
 from probeflow_eval._json import dumps, write_atomic
+from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig, canonical_identity, canonical_spec
-from probeflow_eval.run.records import EpisodeRecord, RecordKey
 
 FORMAT, VERSION = "probeflow-run", 2
 MANIFEST, EPISODES, REJECTED, ERRORS, SUMMARY, LOCK = (

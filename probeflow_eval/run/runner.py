@@ -11,10 +11,10 @@ from collections import Counter
 from pathlib import Path
 
 from probeflow_eval.aggregate import SolverSummary, summarize
+from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.backends import SerialBackend, make_backend
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt, RunInterrupted
-from probeflow_eval.run.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.rundir import EPISODES, MANIFEST, RunDir, read_manifest, scan_episodes
 from probeflow_eval.run.worker import Worker, make_units
 

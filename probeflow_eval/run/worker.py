@@ -18,8 +18,8 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig
-from probeflow_eval.run.records import EpisodeRecord, RecordKey
 
 Emit = Callable[[EpisodeRecord], None]
 

@@ -116,11 +116,6 @@ def train_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out"),
 ) -> None:
     """Train a flow-matching policy on demonstrations and save a checkpoint. Unset options take TrainConfig's defaults."""
-    options = dict(
-        steps=steps, seed=seed, horizon=horizon, n_action_steps=n_action_steps, arch=arch, width=width,
-        blocks=blocks, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps,
-        grad_clip=grad_clip, t_sampling=t_sampling, use_task_id=use_task_id, device=device,
-    )
     if threads < 1:
         raise ValueError(f"--threads must be >= 1, got {threads}")
     import torch
@@ -131,12 +126,11 @@ def train_command(
         set_single_thread()
     else:
         torch.set_num_threads(threads)
-    task_list = None if tasks is None else tuple(t.strip() for t in tasks.split(","))
-    if task_list is not None and not all(task_list):
-        raise ValueError(f"--tasks must be comma-separated task names, got {tasks!r}")
-    keys = None if state_keys is None else tuple(k.strip() for k in state_keys.split(","))
-    config = TrainConfig(tasks=task_list, state_keys=keys, progress=progress,
-                         **{k: v for k, v in options.items() if v is not None})
+    config = TrainConfig.resolve(
+        tasks=tasks, state_keys=state_keys, steps=steps, seed=seed, horizon=horizon, n_action_steps=n_action_steps,
+        arch=arch, width=width, blocks=blocks, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
+        warmup_steps=warmup_steps, grad_clip=grad_clip, t_sampling=t_sampling, use_task_id=use_task_id, device=device,
+        progress=progress)
     path = train_policy(data, out, config, overwrite=overwrite)
     import json
 
@@ -147,25 +141,27 @@ def train_command(
     )
 
 
-def _split(value: str, what: str) -> tuple[str, ...]:
-    items = tuple(v.strip() for v in value.split(","))
-    if not value.strip() or not all(items):
-        raise ValueError(f"{what} must be a comma-separated list, got {value!r}")
-    return items
+def _collect_option(name: str, flag: str, text: str) -> Any:
+    """A ``collect`` option: None is "not given", and the help shows CollectConfig's default for field ``name``."""
+    from probeflow_eval._command import with_default
+    from probeflow_eval.collect import _COLLECT_DEFAULTS
+
+    return typer.Option(None, flag, help=with_default(text, _COLLECT_DEFAULTS[name]))
 
 
 @app.command("collect")
 @boundary
 def collect_command(
-    suite: str = typer.Option("metaworld_mt50", "--suite", help="env suite"),
+    suite: str | None = _collect_option("suite", "--suite", "env suite"),
     tasks: str = typer.Option(..., "--tasks", help="comma-separated tasks or groups, or 'all'"),
-    episodes: int = typer.Option(50, "--episodes", help="demonstrations per task"),
-    style: str = typer.Option("via_point", "--style", help="expert style: scripted (one mode), or multimodal: wall_detour "
-                 "(MetaWorld's walls), bowl_rim (libero_spatial), via_point"),
-    seed: int = typer.Option(0, "--seed", help="collection seed (demo scenes never overlap evaluation scenes)"),
-    max_steps: int = typer.Option(500, "--max-steps", help="step limit per demonstration"),
-    first_scene: int = typer.Option(0, "--first-scene", help="scene of the first demo; LIBERO: 10 holds out the "
-                                    "init states 0-9 that evaluation episodes 0-9 use"),
+    episodes: int | None = _collect_option("episodes", "--episodes", "demonstrations per task"),
+    style: str | None = _collect_option("style", "--style", "expert style: scripted (one mode), or multimodal: "
+                                        "wall_detour (MetaWorld's walls), bowl_rim (libero_spatial), via_point"),
+    seed: int | None = _collect_option("seed", "--seed", "collection seed (demo scenes never overlap evaluation "
+                                       "scenes)"),
+    max_steps: int | None = _collect_option("max_episode_steps", "--max-steps", "step limit per demonstration"),
+    first_scene: int | None = _collect_option("first_scene", "--first-scene", "scene of the first demo; LIBERO: 10 "
+                                              "holds out the init states 0-9 that evaluation episodes 0-9 use"),
     workers: int = typer.Option(1, "--workers", help="tasks collected in parallel processes (the data do not depend on it)"),
     out: Path = typer.Option(..., "--out", help="dataset directory to write; rerunning the command on an unfinished "
                              "one (no meta.json) keeps its finished tasks"),
@@ -175,20 +171,14 @@ def collect_command(
     """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json).
 
     Ctrl-C or SIGTERM stops it within seconds (exit 130 / 143), keeping the tasks already written."""
-    import shlex
-
     from probeflow_eval.collect import CollectConfig, CollectInterrupted, collect
-    from probeflow_eval.envs import resolve_tasks
 
-    config = CollectConfig(suite, tuple(resolve_tasks(suite, tasks)), episodes, style, seed, max_steps, first_scene)
-    command = " ".join(shlex.quote(str(a)) for a in (
-        "probeflow-eval", "collect", "--suite", suite, "--tasks", tasks, "--episodes", episodes, "--style", style,
-        "--seed", seed, "--max-steps", max_steps, "--first-scene", first_scene, "--out", out))
+    config = CollectConfig.resolve(tasks, suite=suite, episodes=episodes, style=style, seed=seed,
+                                   max_episode_steps=max_steps, first_scene=first_scene)
     try:
-        rates = collect(config, out, command=command, workers=workers, overwrite=overwrite)
+        rates = collect(config, out, command=config.command(out, tasks), workers=workers, overwrite=overwrite)
     except CollectInterrupted as stop:
-        resume = command + (f" --workers {workers}" if workers > 1 else "")
-        typer.echo(f"{stop}; resume with: {resume}", err=True)
+        typer.echo(f"{stop}; resume with: {config.command(out, tasks, workers)}", err=True)
         raise typer.Exit(stop.exit_code) from None
     Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
 
@@ -246,12 +236,13 @@ def export_command(
     Console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
 
-def _run_option(name: str, default: object = None) -> object:
-    """A ``run``/``sweep`` option with the flag and help its RunConfig field declares (one place for both)."""
+def _run_option(name: str) -> object:
+    """A ``run``/``sweep`` option with the flag and help its RunConfig field declares; None is "not given", so the
+    field's default (shown in the help) is the only one."""
     from probeflow_eval.run.config import flag_help
 
     flag, help_text = flag_help(name)
-    return typer.Option(default, flag, help=help_text)
+    return typer.Option(None, flag, help=help_text)
 
 
 _WORKERS = typer.Option(1, "--workers", help="worker processes, one torch thread each (results do not depend on it)")
@@ -261,17 +252,17 @@ _BACKEND = typer.Option("local", "--backend", help="local (worker processes) or 
 @app.command("run")
 @boundary
 def run_command(
-    suite: str = _run_option("suite", "metaworld_mt50"),
+    suite: str | None = _run_option("suite"),
     tasks: str | None = _run_option("tasks"),
     policy: str | None = _run_option("policy"),
-    solver: list[str] = _run_option("solvers"),
-    episodes: int = _run_option("episodes", 10),
-    seeds: str = _run_option("seeds", "0,1,2,3,4"),
+    solver: list[str] | None = _run_option("solvers"),
+    episodes: int | None = _run_option("episodes"),
+    seeds: str | None = _run_option("seeds"),
     max_steps: int | None = _run_option("max_steps"),
     n_action_steps: int | None = _run_option("n_action_steps"),
-    device: str = _run_option("device", "cpu"),
-    videos: int = _run_option("videos", 0),
-    record_chunks: bool = _run_option("record_chunks", False),
+    device: str | None = _run_option("device"),
+    videos: int | None = _run_option("videos"),
+    record_chunks: bool | None = _run_option("record_chunks"),
     config: Path | None = typer.Option(None, "--config", help="rerun the config stored in a run directory's "
                                        "manifest.json (leave the other run flags out; --out, --workers, --backend apply)"),
     workers: int = _WORKERS,
@@ -279,98 +270,64 @@ def run_command(
     out: Path = typer.Option(Path("runs/default"), "--out", help="run directory (rerunning resumes it)"),
 ) -> None:
     """Evaluate a policy under several solvers on the same seeded episodes; prints the paper-style table."""
-    options = dict(suite=suite, tasks=tasks, policy=policy, solvers=tuple(solver or ()), episodes=episodes, seeds=seeds,
-                   max_steps=max_steps, n_action_steps=n_action_steps, device=device, videos=videos,
-                   record_chunks=record_chunks)
-    _execute(options, out, workers, backend, manifest=config)
+    from probeflow_eval.run import RunConfig
+
+    given = dict(suite=suite, tasks=tasks, policy=policy, solvers=solver, episodes=episodes, seeds=seeds,
+                 max_steps=max_steps, n_action_steps=n_action_steps, device=device, videos=videos,
+                 record_chunks=record_chunks)
+    run_config = RunConfig.from_manifest(config, given) if config is not None else RunConfig.resolve(**given)
+    _execute(run_config, out, workers, backend)
 
 
-#: sweep parameter -> the ProbeFlow option it sets
-SWEEPS = {"epsilon": "epsilon", "probe-dt": "probe_dt"}
+def _sweep_help() -> str:
+    from probeflow_eval.run.config import SWEEPS
+
+    return f"what to sweep: {', '.join(SWEEPS)}"
+
+
+def _base_help() -> str:
+    from probeflow_eval._command import with_default
+    from probeflow_eval.run.config import SWEEP_BASE
+
+    return with_default("the ProbeFlow spec the values are set on", SWEEP_BASE)
 
 
 @app.command("sweep")
 @boundary
 def sweep_command(
-    parameter: str = typer.Argument(..., help=f"what to sweep: {', '.join(SWEEPS)}"),
+    parameter: str = typer.Argument(..., help=_sweep_help()),
     values: str = typer.Option(..., "--values", help="comma-separated values, e.g. 0.001,0.002,0.004,0.008"),
-    base: str = typer.Option("probeflow", "--base", help="the ProbeFlow spec the values are set on"),
-    suite: str = _run_option("suite", "metaworld_mt50"),
+    base: str | None = typer.Option(None, "--base", help=_base_help()),
+    suite: str | None = _run_option("suite"),
     tasks: str | None = _run_option("tasks"),
     policy: str | None = _run_option("policy"),
-    episodes: int = _run_option("episodes", 10),
-    seeds: str = _run_option("seeds", "0,1,2,3,4"),
+    episodes: int | None = _run_option("episodes"),
+    seeds: str | None = _run_option("seeds"),
     max_steps: int | None = _run_option("max_steps"),
     n_action_steps: int | None = _run_option("n_action_steps"),
-    device: str = _run_option("device", "cpu"),
+    device: str | None = _run_option("device"),
     workers: int = _WORKERS,
     backend: str = _BACKEND,
     out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
 ) -> None:
     """Sweep one ProbeFlow option (the paper's Tables III/IV and Fig. 4) into a normal run directory."""
-    specs = _sweep_specs(parameter, values, base)
-    options = dict(suite=suite, tasks=tasks, policy=policy, solvers=specs, episodes=episodes, seeds=seeds,
-                   max_steps=max_steps, n_action_steps=n_action_steps, device=device)
-    _execute(options, out or Path(f"runs/sweep_{parameter}"), workers, backend)
+    from probeflow_eval.run import RunConfig
+    from probeflow_eval.run.config import sweep_solvers
+
+    solvers = sweep_solvers(parameter, values, base)
+    run_config = RunConfig.resolve(suite=suite, tasks=tasks, policy=policy, solvers=solvers, episodes=episodes,
+                                   seeds=seeds, max_steps=max_steps, n_action_steps=n_action_steps, device=device)
+    _execute(run_config, out or Path(f"runs/sweep_{parameter}"), workers, backend)
 
 
-def _sweep_specs(parameter: str, values: str, base: str) -> tuple[str, ...]:
-    from probeflow_eval.solvers import parse_spec
-
-    if parameter not in SWEEPS:
-        raise ValueError(f"unknown sweep {parameter!r}; expected one of: {', '.join(SWEEPS)}")
-    name, options = parse_spec(base)
-    if name != "probeflow":
-        raise ValueError(f"--base must be a probeflow spec, got {base!r}")
-    key = SWEEPS[parameter]
-    if key in options:
-        raise ValueError(f"--base must not set {key}: the sweep sets it")
-    _floats(values, "--values")
-    return tuple(f"{base.strip()}{',' if ':' in base else ':'}{key}={v.strip()}" for v in values.split(","))
-
-
-def _floats(value: str, what: str) -> list[float]:
-    try:
-        return [float(v) for v in _split(value, what)]
-    except ValueError:
-        raise ValueError(f"{what} must be comma-separated numbers, got {value!r}") from None
-
-
-def _config_from_manifest(path: Path, options: dict[str, object]) -> object:
-    """``run --config``: the config a manifest stores; run flags given beside it are refused, not merged."""
-    import json
-
-    from probeflow_eval.run.config import RunConfig
-
-    defaults = dict(suite="metaworld_mt50", tasks=None, policy=None, solvers=(), episodes=10, seeds="0,1,2,3,4",
-                    max_steps=None, n_action_steps=None, device="cpu", videos=0, record_chunks=False)
-    given = sorted(k for k, v in options.items() if v != defaults[k])
-    if given:
-        raise ValueError(f"--config reruns a stored config; leave out the run flags given beside it ({', '.join(given)})")
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ValueError(f"--config {path}: cannot read a manifest.json ({err})") from None
-    config = RunConfig.from_json(data.get("config") if isinstance(data, dict) else None)
-    if isinstance(data.get("policy_pin"), dict):  # the same checkpoint, or refused
-        from probeflow_eval.policies import check_pin, pin_policy
-
-        check_pin(data["policy_pin"], now=pin_policy(config.policy), what=f"the run of --config {path}")
-    return config
-
-
-def _execute(options: dict[str, object], out: Path, workers: int, backend: str, manifest: Path | None = None) -> None:
-    """Resolve everything, then evaluate; bad input is one stderr line and exit 2, with nothing written.
+def _execute(config: Any, out: Path, workers: int, backend: str) -> None:
+    """Evaluate a resolved config; bad input was one stderr line and exit 2 before this, with nothing written.
 
     Episodes that stopped on machine errors: the table of the outcomes, then one line and exit 1.
     """
+    from probeflow_eval.run import RunErrors, RunInterrupted, evaluate, make_backend
     from probeflow_eval.aggregate import markdown_table, per_task_table
-    from probeflow_eval.run import DEFAULT_SOLVERS, RunConfig, RunErrors, RunInterrupted, evaluate, make_backend
 
-    if manifest is not None:
-        config = _config_from_manifest(manifest, options)
-    else:
-        config = RunConfig.resolve(**{**options, "solvers": options["solvers"] or DEFAULT_SOLVERS})
     make_backend(backend, workers)  # refused here, before the run directory exists
     try:
         summaries = evaluate(config, out, workers=workers, backend=backend)
@@ -385,13 +342,26 @@ def _execute(options: dict[str, object], out: Path, workers: int, backend: str, 
     typer.echo(markdown_table(summaries) + "\n\n" + per_task_table(summaries) + f"\n\nresults: {out}")
 
 
+def _replay_option(cls_name: str, name: str, flag: str, text: str) -> Any:
+    """A ``fidelity``/``calibrate`` option: None is "not given", and the help shows the default of field ``name``
+    of ``replay_config.<cls_name>``."""
+    from probeflow_eval import replay_config
+    from probeflow_eval._command import with_default
+
+    default = replay_config.default_of(getattr(replay_config, cls_name), name)
+    return typer.Option(None, flag, help=with_default(text, default))
+
+
 @app.command("fidelity")
 @boundary
 def fidelity_command(
     run: Path = typer.Argument(..., help="a run directory made with `probeflow-eval run --record-chunks`"),
-    solver: list[str] = typer.Option(None, "--solver", help="solver spec to replay, repeatable (default: the run's own)"),
-    reference: str = typer.Option("euler:n=200", "--reference", help="the solve errors are measured against"),
-    tolerance: float = typer.Option(0.02, "--tolerance", help="chunk RMS error (normalised actions) the oracle must meet"),
+    solver: list[str] | None = typer.Option(None, "--solver", help="solver spec to replay, repeatable (default: the "
+                                            "run's own)"),
+    reference: str | None = _replay_option("FidelityConfig", "reference", "--reference", "the solve errors are "
+                                           "measured against"),
+    tolerance: float | None = _replay_option("FidelityConfig", "tolerance", "--tolerance", "chunk RMS error "
+                                             "(normalised actions) the oracle must meet"),
     seeds: str | None = typer.Option(None, "--seeds", help="only chunks recorded under these seeds (default: all)"),
     recorded_under: str | None = typer.Option(None, "--recorded-under", help="only chunks recorded under this solver"),
     max_chunks: int | None = typer.Option(None, "--max-chunks", help="replay at most this many chunks (>= 1)"),
@@ -400,21 +370,18 @@ def fidelity_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace files already at --out"),
 ) -> None:
     """Replay recorded chunks under any solvers, offline: error against a reference, NFE, ms, the Euler oracle."""
-    from probeflow_eval.fidelity import check_report, fidelity, labels_for, markdown, write_report
+    from probeflow_eval.fidelity import check_report, markdown, write_report
+    from probeflow_eval.replay_config import FidelityConfig
 
     if out is not None:
         check_report(run, out, overwrite)  # before the replay, which can take minutes
-    specs = list(solver or ()) or list(labels_for(run).values())
-    result = fidelity(run, specs, reference=reference, tolerance=tolerance, max_chunks=max_chunks,
-                      seeds=None if seeds is None else _ints(seeds, "--seeds"), source_solver=recorded_under)
+    config = FidelityConfig.resolve(run, solvers=solver, reference=reference, tolerance=tolerance, seeds=seeds,
+                                    recorded_under=recorded_under, max_chunks=max_chunks)
+    result = config.replay()
     if out is None:
         typer.echo(markdown(result))
         return
-    command = " ".join(["probeflow-eval fidelity", str(run), *(f"--solver {s}" for s in solver or ()),
-                        f"--reference {reference} --tolerance {tolerance:g}", *([f"--seeds {seeds}"] if seeds else []),
-                        *([f"--recorded-under {recorded_under}"] if recorded_under else []),
-                        *([f"--max-chunks {max_chunks}"] if max_chunks is not None else []), f"--out {out}"])
-    written = write_report(result, out, command, overwrite)
+    written = write_report(result, out, config.command(out), overwrite)
     typer.echo(f"wrote {' and '.join(map(str, written[:2]))}")
 
 
@@ -425,28 +392,25 @@ def calibrate_command(
     family: str = typer.Option(..., "--family", help="euler, probeflow or probe_table"),
     tolerance: float | None = typer.Option(None, "--tolerance", help="the error statistic to meet (chunk RMS, normalised)"),
     nfe_budget: float | None = typer.Option(None, "--nfe-budget", help="the mean NFE per chunk not to exceed"),
-    statistic: str = typer.Option("mean", "--statistic", help="mean or p95 of the chunk errors"),
-    base: str = typer.Option("", "--base", help="probeflow family: the spec epsilon is set on (e.g. probeflow:n_max=20)"),
+    statistic: str | None = _replay_option("CalibrateConfig", "statistic", "--statistic", "mean or p95 of the chunk "
+                                           "errors"),
+    base: str | None = typer.Option(None, "--base", help="probeflow family: the spec epsilon is set on (e.g. "
+                                    "probeflow:n_max=20)"),
     fit_seeds: str | None = typer.Option(None, "--fit-seeds", help="seeds to fit on (default: all but the last)"),
     test_seeds: str | None = typer.Option(None, "--test-seeds", help="held-out seeds (default: the others)"),
-    reference: str = typer.Option("euler:n=200", "--reference", help="the solve errors are measured against"),
+    reference: str | None = _replay_option("CalibrateConfig", "reference", "--reference", "the solve errors are "
+                                           "measured against"),
     recorded_under: str | None = typer.Option(None, "--recorded-under", help="only chunks recorded under this solver"),
 ) -> None:
     """Pick a schedule's setting on recorded chunks of some seeds, check it on the others; the last line is the spec."""
-    from probeflow_eval.calibrate import calibrate, markdown
+    from probeflow_eval.calibrate import markdown
+    from probeflow_eval.replay_config import CalibrateConfig
 
-    result = calibrate(run, family, tolerance=tolerance, nfe_budget=nfe_budget, statistic=statistic, base=base,
-                       fit_seeds=_ints(fit_seeds, "--fit-seeds") if fit_seeds else None,
-                       test_seeds=_ints(test_seeds, "--test-seeds") if test_seeds else None,
-                       reference=reference, source_solver=recorded_under)
+    config = CalibrateConfig.resolve(run, family, tolerance=tolerance, nfe_budget=nfe_budget, statistic=statistic,
+                                     base=base, fit_seeds=fit_seeds, test_seeds=test_seeds, reference=reference,
+                                     recorded_under=recorded_under)
+    result = config.calibrate()
     typer.echo(markdown(result) + "\n\n" + result.chosen.spec)
-
-
-def _ints(value: str, what: str) -> list[int]:
-    try:
-        return [int(v) for v in _split(value, what)]
-    except ValueError:
-        raise ValueError(f"{what} must be comma-separated ints, got {value!r}") from None
 
 
 def main() -> None:

@@ -49,8 +49,11 @@ _SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 @dataclasses.dataclass(frozen=True)
 class CollectConfig:
-    suite: str
-    tasks: tuple[str, ...]
+    """One collection, stored in ``collect.json`` and ``meta.json``. Each field's default is the one default of
+    its setting (the CLI passes None, "not given"; :meth:`resolve` fills it); ``tasks`` must be given."""
+
+    suite: str = "metaworld_mt50"
+    tasks: tuple[str, ...] = ()
     episodes: int = 50
     style: str = "via_point"
     seed: int = 0
@@ -69,6 +72,33 @@ class CollectConfig:
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
         EXPERT_STYLES.get(self.style)  # unknown style -> the list of valid ones
+
+    @classmethod
+    def resolve(cls, selection: str, **given: Any) -> CollectConfig:
+        """CLI values -> a config: ``selection`` is ``--tasks`` ('all', groups or a comma list), a None is "not
+        given" and takes the field's default."""
+        from probeflow_eval.envs import resolve_tasks
+
+        options = {k: v for k, v in given.items() if v is not None}
+        suite = options.get("suite", _COLLECT_DEFAULTS["suite"])
+        return cls(**{**options, "tasks": tuple(resolve_tasks(suite, selection))})
+
+    def command(self, out: str | Path, selection: str | None = None, workers: int = 1) -> str:
+        """The ``probeflow-eval collect`` line that makes this dataset in ``out``, every setting spelled out.
+
+        ``selection`` is the ``--tasks`` text as given (so 'all' stays 'all'; default: the task list). ``workers``
+        > 1 is added for a resume line only: the data do not depend on it.
+        """
+        from probeflow_eval._command import command_line
+
+        return command_line("collect", [
+            ("--suite", self.suite), ("--tasks", selection or ",".join(self.tasks)), ("--episodes", self.episodes),
+            ("--style", self.style), ("--seed", self.seed), ("--max-steps", self.max_episode_steps),
+            ("--first-scene", self.first_scene), ("--out", out), ("--workers", workers if workers > 1 else None)])
+
+
+#: Each CollectConfig field's default, by name (what the CLI's help shows).
+_COLLECT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(CollectConfig)}
 
 
 def env_seed(config: CollectConfig, episode: int, n_modes: int = 1) -> int:

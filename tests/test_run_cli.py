@@ -335,3 +335,34 @@ def test_each_suite_says_its_own_step_limit():
 
     assert get_suite("metaworld_mt50").default_max_steps() == 500
     assert [get_suite(s).default_max_steps() for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] == [220, 280, 300, 520]
+
+
+def test_command_lines_are_written_once_and_shell_quoted():
+    import shlex
+
+    from probeflow_eval._command import command_line
+
+    line = command_line("report experts", [("--out", "a b.md"), ("--overwrite", True), ("--title", None),
+                                           ("--record-chunks", False)], positional=["data/x y", "data/z"])
+    assert line == "probeflow-eval report experts 'data/x y' data/z --out 'a b.md' --overwrite"
+    assert shlex.split(line)[3:] == ["data/x y", "data/z", "--out", "a b.md", "--overwrite"]
+
+
+def test_sweep_solvers_are_built_by_the_registry_with_the_users_spelling():
+    from probeflow_eval.run.config import sweep_solvers
+
+    choices = sweep_solvers("epsilon", "0.001, 0.002", " probeflow:n_max=20 ")
+    assert [c.label for c in choices] == ["probeflow:n_max=20,epsilon=0.001", "probeflow:n_max=20,epsilon=0.002"]
+    assert [c.solver for c in choices] == [make_solver(c.label) for c in choices]
+    with pytest.raises(ValueError, match="must not set epsilon"):
+        sweep_solvers("epsilon", "0.1", "probeflow:epsilon=0.2")
+
+
+def test_config_refuses_any_run_flag_given_even_at_its_default(tmp_path):
+    from probeflow_eval.run import RunConfig
+
+    # refused before the manifest is read: a flag equal to its default was still given
+    with pytest.raises(ValueError, match=r"leave out the run flags given beside it \(episodes\)"):
+        RunConfig.from_manifest(tmp_path / "missing.json", {"episodes": 10, "seeds": None})
+    res = CliRunner().invoke(app, ["run", "--config", str(tmp_path / "missing.json"), "--device", "cpu"])
+    assert res.exit_code == 2 and "(device)" in res.output

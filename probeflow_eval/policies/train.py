@@ -12,7 +12,6 @@ import json
 import logging
 import math
 import re
-import shlex
 import time
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import torch.nn.functional as F
 
 import probeflow_eval
 from probeflow_eval._checks import is_int
+from probeflow_eval._command import command_line
 from probeflow_eval.data import DemoDataset, load_dataset
 from probeflow_eval.policies.checkpoint import PolicyConfig, check_checkpoint_out, check_device, save_policy
 from probeflow_eval.policies.models import ARCHITECTURES, EncoderConfig, ModelConfig, ReferenceFlowModel, build_model
@@ -96,11 +96,38 @@ class TrainConfig:
             raise ValueError(f"device must be a torch device string like 'cpu' or 'cuda:0', got {self.device!r}") from None
         self.model_config(state_dim=1, action_dim=1, n_tasks=0)  # arch name and width/blocks fit the head
 
+    @classmethod
+    def resolve(cls, *, tasks: str | None = None, state_keys: str | None = None, **given: Any) -> TrainConfig:
+        """CLI values -> a config: ``tasks`` and ``state_keys`` are comma lists; a None is "not given" and takes the
+        field's default."""
+        task_list = None if tasks is None else tuple(t.strip() for t in tasks.split(","))
+        if task_list is not None and not all(task_list):
+            raise ValueError(f"--tasks must be comma-separated task names, got {tasks!r}")
+        keys = None if state_keys is None else tuple(k.strip() for k in state_keys.split(","))
+        return cls(tasks=task_list, state_keys=keys, **{k: v for k, v in given.items() if v is not None})
+
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
         data["tasks"] = list(self.tasks) if self.tasks is not None else None
         data["state_keys"] = list(self.state_keys) if self.state_keys is not None else None
         return data
+
+    def command(self, data: Any, out: Any) -> str:
+        """The ``probeflow-eval train`` line that trains this config on ``data`` into ``out``.
+
+        Every option spelled out, so a change of defaults does not change what it reproduces.
+        """
+        flags: list[tuple[str, Any]] = [("--data", data), ("--out", out)]
+        for key, value in self.to_dict().items():
+            if key == "progress":
+                continue  # how training looks, not what it makes
+            if key in ("tasks", "state_keys"):
+                flags.append((f"--{key.replace('_', '-')}", None if value is None else ",".join(value)))
+            elif key == "use_task_id":
+                flags.append(("--task-id" if value else "--no-task-id", True))
+            else:
+                flags.append((f"--{key.replace('_', '-')}", value))
+        return command_line("train", flags)
 
     def model_config(self, state_dim: int, action_dim: int, n_tasks: int) -> ModelConfig:
         head = ARCHITECTURES.get(self.arch).config_for(
@@ -356,7 +383,7 @@ def _model_card(path: Path, config: PolicyConfig) -> str:
         "## Recipe",
         "Reproduce with:",
         "```",
-        _reproduce_command(train, (config.dataset or {}).get("path"), path),
+        TrainConfig(**train).command((config.dataset or {}).get("path"), path.name),
         "```",
         "```json",
         json.dumps(train, indent=2, sort_keys=True),
@@ -369,18 +396,3 @@ def _model_card(path: Path, config: PolicyConfig) -> str:
         "",
     ]
     return "\n".join(lines)
-
-
-def _reproduce_command(train: dict[str, Any], data: str | None, out: Path) -> str:
-    """Every option spelled out, so a change of defaults does not change what it reproduces."""
-    parts = ["probeflow-eval train", f"--data {data}", f"--out {out.name}"]
-    for key, value in train.items():
-        if key == "progress" or (key in ("tasks", "state_keys") and value is None):
-            continue
-        if key in ("tasks", "state_keys"):
-            parts.append(f"--{key.replace('_', '-')} {shlex.quote(','.join(value))}")
-        elif key == "use_task_id":
-            parts.append("--task-id" if value else "--no-task-id")
-        else:
-            parts.append(f"--{key.replace('_', '-')} {value}")
-    return " ".join(parts)

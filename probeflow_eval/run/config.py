@@ -10,11 +10,13 @@ re-parse anything.
 from __future__ import annotations
 
 import dataclasses
-import shlex
+import json
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from probeflow_eval._checks import is_int
+from probeflow_eval._command import command_line, with_default
 from probeflow_eval.solvers import Solver, make_solver
 
 #: The paper's comparison set (Table I): fixed Euler 50/20/10/3, AB2-10, RK45 and ProbeFlow's defaults.
@@ -44,17 +46,26 @@ class SolverChoice:
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """A fully checked run: construct it with :meth:`resolve` (raw values) or directly (typed values)."""
+    """A fully checked run: construct it with :meth:`resolve` (raw values) or directly (typed values).
+
+    Each field's default is the one default of its setting (the CLI passes None, "not given"). The defaults that
+    depend on the suite or the policy (``tasks``, ``policy``, ``max_steps``) are worked out in one place,
+    :func:`_fill_defaults`, when the config is built: ``policy`` "" is the suite's first bundled policy trained on
+    the tasks, ``tasks`` () the policy's tasks (every task of the suite for a policy that lists none), and
+    ``max_steps`` None the suite's step limit.
+    """
 
     suite: str = _field("metaworld_mt50", "--suite", "env suite")
     tasks: tuple[str, ...] = _field((), "--tasks", "comma-separated tasks or groups, or 'all' (default: the policy's "
                                     "tasks; all of the suite's for a language-conditioned policy)")
     policy: str = _field("", "--policy", "a bundled policy name or a checkpoint directory (default: the first of "
                          "the suite's bundled policies trained on every task asked for)")
-    solvers: tuple[SolverChoice, ...] = _field((), "--solver", "solver spec, repeatable (default: the paper's set)")
+    solvers: tuple[SolverChoice, ...] = _field(tuple(SolverChoice.parse(s) for s in DEFAULT_SOLVERS), "--solver",
+                                               "solver spec, repeatable (default: the paper's set)")
     episodes: int = _field(10, "--episodes", "episodes per task per seed")
     seeds: tuple[int, ...] = _field((0, 1, 2, 3, 4), "--seeds", "comma-separated evaluation seeds")
-    max_steps: int = _field(500, "--max-steps", "env step limit per episode (default: the suite's; MetaWorld 500, LIBERO 220-520)")
+    max_steps: int | None = _field(None, "--max-steps", "env step limit per episode (default: the suite's; MetaWorld "
+                                   "500, LIBERO 220-520)")
     n_action_steps: int | None = _field(None, "--n-action-steps", "actions executed per chunk (default: the policy's)")
     device: str = _field("cpu", "--device", "torch device")
     videos: int = _field(0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)")
@@ -62,43 +73,70 @@ class RunConfig:
                                  "for offline replay (`probeflow-eval fidelity`, `calibrate`)")
 
     def __post_init__(self) -> None:
+        _fill_defaults(self)
         _check_counts(self)
         _check_solvers(self.solvers)
         _check_against_suite_and_policy(self)
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def resolve(cls, *, suite: str = "metaworld_mt50", tasks: str | Sequence[str] | None = None, policy: str | None = None,
-                solvers: Sequence[str] = DEFAULT_SOLVERS, episodes: int = 10, seeds: str | Sequence[int] = (0, 1, 2, 3, 4),
-                max_steps: int | None = None, n_action_steps: int | None = None, device: str = "cpu",
-                videos: int = 0, record_chunks: bool = False) -> RunConfig:
-        """Raw values as a user gives them (comma lists, None for "the default") -> a checked config.
+    def resolve(cls, *, suite: str | None = None, tasks: str | Sequence[str] | None = None, policy: str | None = None,
+                solvers: Sequence[str | SolverChoice] | None = None, episodes: int | None = None,
+                seeds: str | Sequence[int] | None = None, max_steps: int | None = None,
+                n_action_steps: int | None = None, device: str | None = None, videos: int | None = None,
+                record_chunks: bool | None = None) -> RunConfig:
+        """Raw values as a user gives them (comma lists, spec strings) -> a checked config; None is "not given",
+        which takes the field's default.
 
         ValueError (or FileNotFoundError for a missing policy) with one line saying what was expected.
         """
         from probeflow_eval.envs import get_suite
-        from probeflow_eval.policies import default_policy, describe_policy
 
-        suite_obj = get_suite(suite)  # an unknown suite is named before anything else
+        raw = dict(suite=suite, tasks=tasks, policy=policy, solvers=solvers, episodes=episodes, seeds=seeds,
+                   max_steps=max_steps, n_action_steps=n_action_steps, device=device, videos=videos,
+                   record_chunks=record_chunks)
+        given = {k: v for k, v in raw.items() if v is not None}
+        suite_obj = get_suite(given.get("suite", _DEFAULTS["suite"]))  # an unknown suite is named before anything else
         if isinstance(tasks, str):
-            tasks = suite_obj.resolve(tasks)
-        policy = default_policy(suite, tasks or ()) if policy is None else policy  # the first that knows the tasks
-        policy_tasks = describe_policy(policy).tasks
-        task_list = tuple(tasks) if tasks else tuple(policy_tasks) or tuple(suite_obj.tasks())  # any-task policy: all
-        return cls(suite=suite, tasks=task_list, policy=str(policy), solvers=tuple(SolverChoice.parse(s) for s in solvers),
-                   episodes=episodes, seeds=_seeds(seeds), device=device, videos=videos, n_action_steps=n_action_steps,
-                   record_chunks=record_chunks,
-                   max_steps=suite_obj.default_max_steps() if max_steps is None else max_steps)
+            given["tasks"] = suite_obj.resolve(tasks)
+        if "tasks" in given:
+            given["tasks"] = tuple(given["tasks"])
+        if "seeds" in given:
+            given["seeds"] = _seeds(seeds)
+        if "solvers" in given:
+            given["solvers"] = tuple(SolverChoice.parse(s) if isinstance(s, str) else s for s in given["solvers"])
+        return cls(**given)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> RunConfig:
         """The config a manifest's ``config`` holds (what ``run --config manifest.json`` reruns)."""
         if not isinstance(data, dict):
             raise ValueError(f"a run config must be a JSON object, got {type(data).__name__}")
-        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+        unknown = sorted(set(data) - set(_DEFAULTS))
         if unknown:
             raise ValueError(f"unknown run config field(s): {', '.join(unknown)}")
-        return cls.resolve(**{k: v for k, v in data.items() if v is not None or k == "n_action_steps"})
+        return cls.resolve(**data)
+
+    @classmethod
+    def from_manifest(cls, path: str | Path, given: dict[str, Any] | None = None) -> RunConfig:
+        """``run --config``: the config a run directory's manifest.json stores, its pinned policy verified.
+
+        Settings ``given`` beside it (not None) are refused, not merged: the rerun is the stored run or nothing.
+        """
+        named = sorted(k for k, v in (given or {}).items() if v is not None)
+        if named:
+            raise ValueError("--config reruns a stored config; leave out the run flags given beside it "
+                             f"({', '.join(named)})")
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"--config {path}: cannot read a manifest.json ({err})") from None
+        config = cls.from_json(data.get("config") if isinstance(data, dict) else None)
+        if isinstance(data.get("policy_pin"), dict):  # the same checkpoint, or refused
+            from probeflow_eval.policies import check_pin, pin_policy
+
+            check_pin(data["policy_pin"], now=pin_policy(config.policy), what=f"the run of --config {path}")
+        return config
 
     # ------------------------------------------------------------------ views
     def to_json(self) -> dict[str, Any]:
@@ -118,26 +156,76 @@ class RunConfig:
     def specs(self) -> tuple[str, ...]:
         return tuple(c.spec for c in self.solvers)
 
-    def to_args(self) -> list[str]:
+    def flags(self) -> list[tuple[str, Any]]:
         """The ``probeflow-eval run`` flags that give this config (defaults spelled out, so nothing drifts)."""
-        args: list[str] = []
+        flags: list[tuple[str, Any]] = []
         for f in dataclasses.fields(self):
             value, flag = getattr(self, f.name), f.metadata["flag"]
             if f.name == "solvers":
-                args += [a for c in self.solvers for a in (flag, c.label)]
+                flags += [(flag, c.label) for c in self.solvers]
             elif f.name == "tasks":
-                args += [flag, _task_selection(self.suite, self.tasks)]
+                flags.append((flag, _task_selection(self.suite, self.tasks)))
             elif f.name == "seeds":
-                args += [flag, ",".join(map(str, value))]
-            elif isinstance(value, bool):
-                args += [flag] if value else []
-            elif value is not None and not (f.name == "videos" and not value):
-                args += [flag, str(value)]
-        return args
+                flags.append((flag, ",".join(map(str, value))))
+            elif f.name == "videos":
+                flags.append((flag, value or None))  # off is no flag, as before the option existed
+            else:
+                flags.append((flag, value))
+        return flags
 
     def command(self, out: Any) -> str:
         """The ``probeflow-eval run`` command that reproduces this run into ``out``."""
-        return " ".join(shlex.quote(a) for a in ["probeflow-eval", "run", *self.to_args(), "--out", str(out)])
+        return command_line("run", [*self.flags(), ("--out", out)])
+
+
+#: Each field's default, by name (what "not given" becomes before :func:`_fill_defaults`).
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(RunConfig)}
+
+
+def _fill_defaults(c: RunConfig) -> None:
+    """The defaults that depend on the suite or the policy, worked out once, on the frozen config."""
+    from probeflow_eval.envs import get_suite
+    from probeflow_eval.policies import default_policy, describe_policy
+
+    suite = get_suite(c.suite)
+    if not c.policy:
+        object.__setattr__(c, "policy", str(default_policy(c.suite, c.tasks)))  # the first that knows the tasks
+    if not c.tasks:
+        object.__setattr__(c, "tasks", tuple(describe_policy(c.policy).tasks) or tuple(suite.tasks()))  # any-task: all
+    if c.max_steps is None:
+        object.__setattr__(c, "max_steps", suite.default_max_steps())
+
+
+#: sweep parameter -> the ProbeFlow option it sets
+SWEEPS = {"epsilon": "epsilon", "probe-dt": "probe_dt"}
+#: the ProbeFlow spec a sweep sets its values on, unless ``--base`` is given
+SWEEP_BASE = "probeflow"
+
+
+def sweep_solvers(parameter: str, values: str, base: str | None = None) -> tuple[SolverChoice, ...]:
+    """``probeflow-eval sweep``: one solver per value, ``base`` with the swept option set, built by the registry.
+
+    Labels keep the user's spelling (``probeflow:n_max=20,epsilon=0.002``), as ``--solver`` labels do: they are
+    what tables and the manifest show.
+    """
+    from probeflow_eval.solvers import parse_spec
+
+    base = SWEEP_BASE if base is None else base.strip()
+    if parameter not in SWEEPS:
+        raise ValueError(f"unknown sweep {parameter!r}; expected one of: {', '.join(SWEEPS)}")
+    name, options = parse_spec(base)
+    if name != "probeflow":
+        raise ValueError(f"--base must be a probeflow spec, got {base!r}")
+    key = SWEEPS[parameter]
+    if key in options:
+        raise ValueError(f"--base must not set {key}: the sweep sets it")
+    items = [v.strip() for v in values.split(",")]
+    try:
+        [float(v) for v in items]
+    except ValueError:
+        raise ValueError(f"--values must be comma-separated numbers, got {values!r}") from None
+    sep = "," if ":" in base else ":"
+    return tuple(SolverChoice(f"{base}{sep}{key}={v}", make_solver(base, **{key: v})) for v in items)
 
 
 def _task_selection(suite: str, tasks: Sequence[str]) -> str:
@@ -152,9 +240,9 @@ def _task_selection(suite: str, tasks: Sequence[str]) -> str:
 
 
 def flag_help(name: str) -> tuple[str, str]:
-    """(flag, help) of a RunConfig field, for the CLI."""
+    """(flag, help) of a RunConfig field, for the CLI; the help shows the field's default."""
     meta = {f.name: f.metadata for f in dataclasses.fields(RunConfig)}[name]
-    return meta["flag"], meta["help"]
+    return meta["flag"], with_default(meta["help"], _DEFAULTS[name])
 
 
 def canonical_identity(config_json: dict[str, Any]) -> dict[str, Any]:

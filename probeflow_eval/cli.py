@@ -326,7 +326,7 @@ def _execute(config: Any, out: Path, workers: int, backend: str) -> None:
     Episodes that stopped on machine errors: the table of the outcomes, then one line and exit 1.
     """
     from probeflow_eval.run import RunErrors, RunInterrupted, evaluate, make_backend
-    from probeflow_eval.aggregate import markdown_table, per_task_table
+    from probeflow_eval.tables import markdown_table, per_task_table
 
     make_backend(backend, workers)  # refused here, before the run directory exists
     try:

@@ -87,6 +87,17 @@ def solvers_command() -> None:
     Console().print(table)
 
 
+def _train_option(name: str, text: str) -> Any:
+    """A ``train`` option ``--name``: None is "not given", and the help shows TrainConfig's default for ``name``."""
+    import dataclasses
+
+    from probeflow_eval._command import with_default
+    from probeflow_eval.policies import TrainConfig
+
+    default = {f.name: f.default for f in dataclasses.fields(TrainConfig)}[name]
+    return typer.Option(None, "--" + name.replace("_", "-"), help=with_default(text, default).strip())
+
+
 @app.command("train")
 @boundary
 def train_command(
@@ -96,21 +107,21 @@ def train_command(
     state_keys: str | None = typer.Option(None, "--state-keys", help="comma-separated regexes over the state's slice "
                                           "names (meta.json state_layout) to train on, e.g. 'robot0_eef_pos,robot0_gripper_qpos,.*_pos' "
                                           "(default: the whole state)"),
-    steps: int | None = typer.Option(None, "--steps", help="optimiser iterations"),
-    seed: int | None = typer.Option(None, "--seed", help="seed for weights, batches and noise"),
-    horizon: int | None = typer.Option(None, "--horizon", help="action chunk length H"),
-    n_action_steps: int | None = typer.Option(None, "--n-action-steps", help="actions executed per chunk K"),
-    arch: str | None = typer.Option(None, "--arch", help="velocity head: film_mlp or dit"),
-    width: int | None = typer.Option(None, "--width", help="head and encoder width"),
-    blocks: int | None = typer.Option(None, "--blocks", help="residual blocks (film_mlp) or layers (dit)"),
-    batch_size: int | None = typer.Option(None, "--batch-size"),
-    lr: float | None = typer.Option(None, "--lr", help="peak AdamW learning rate (cosine decay)"),
-    weight_decay: float | None = typer.Option(None, "--weight-decay"),
-    warmup_steps: int | None = typer.Option(None, "--warmup-steps"),
-    grad_clip: float | None = typer.Option(None, "--grad-clip", help="max gradient norm; 0 disables"),
-    t_sampling: str | None = typer.Option(None, "--t-sampling", help="uniform, beta or logit_normal"),
+    steps: int | None = _train_option("steps", "optimiser iterations"),
+    seed: int | None = _train_option("seed", "seed for weights, batches and noise"),
+    horizon: int | None = _train_option("horizon", "action chunk length H"),
+    n_action_steps: int | None = _train_option("n_action_steps", "actions executed per chunk K"),
+    arch: str | None = _train_option("arch", "velocity head: film_mlp or dit"),
+    width: int | None = _train_option("width", "head and encoder width"),
+    blocks: int | None = _train_option("blocks", "residual blocks (film_mlp) or layers (dit)"),
+    batch_size: int | None = _train_option("batch_size", ""),
+    lr: float | None = _train_option("lr", "peak AdamW learning rate (cosine decay)"),
+    weight_decay: float | None = _train_option("weight_decay", ""),
+    warmup_steps: int | None = _train_option("warmup_steps", ""),
+    grad_clip: float | None = _train_option("grad_clip", "max gradient norm; 0 disables"),
+    t_sampling: str | None = _train_option("t_sampling", "uniform, beta or logit_normal"),
     use_task_id: bool | None = typer.Option(None, "--task-id/--no-task-id", help="learned task embedding"),
-    device: str | None = typer.Option(None, "--device", help="torch device, e.g. cpu or cuda"),
+    device: str | None = _train_option("device", "torch device, e.g. cpu or cuda"),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar with the loss"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out"),

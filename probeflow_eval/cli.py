@@ -203,7 +203,7 @@ app.add_typer(report_app, name="report")
 def report_markdown_command(
     runs: list[Path] = typer.Argument(..., help="run directories written by `probeflow-eval run`"),
     out: Path = typer.Option(Path("report.md"), "--out", help="markdown file; PNG plots are written beside it"),
-    title: str = typer.Option("probeflow-eval report", "--title"),
+    title: str | None = typer.Option(None, "--title", help="the report's heading  \\[default: probeflow-eval report]"),
     fidelity: Path | None = typer.Option(None, "--fidelity", help="JSON from `probeflow-eval fidelity --out`: adds "
                                          "offline chunk error next to closed-loop success, with the rank correlation"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a report (and its PNGs) already at --out"),
@@ -211,7 +211,8 @@ def report_markdown_command(
     """Paper-style tables (and plots, with the `plots` extra) from stored results only."""
     from probeflow_eval.report import write_markdown
 
-    path = write_markdown(list(runs), out, title=title, fidelity=fidelity, overwrite=overwrite)
+    given = {"title": title} if title is not None else {}  # the default lives in write_markdown
+    path = write_markdown(list(runs), out, fidelity=fidelity, overwrite=overwrite, **given)
     typer.echo(f"wrote {path}")
 
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
-import shlex
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 from probeflow_eval._checks import is_int
+from probeflow_eval._command import command_line
 from probeflow_eval._io import OutputError, check_outputs, make_dir, write_text, write_together
 from probeflow_eval.aggregate import (
     Analysis,
@@ -61,7 +61,10 @@ def _labels(manifests: list[dict[str, Any]]) -> dict[str, str]:
     return labels
 
 
-def write_markdown(run_dirs: list[Path], out: Path, title: str = "probeflow-eval report", plots: bool = True,
+DEFAULT_TITLE = "probeflow-eval report"
+
+
+def write_markdown(run_dirs: list[Path], out: Path, title: str = DEFAULT_TITLE, plots: bool = True,
                    fidelity: Path | None = None, *, overwrite: bool = False) -> Path:
     """The report of ``run_dirs``; ``fidelity`` (a JSON written by ``probeflow-eval fidelity --out``) adds the
     solvers' offline chunk errors next to their closed-loop success, with the rank correlation.
@@ -109,7 +112,8 @@ def _markdown(run_dirs: list[Path], out: Path, title: str, records: list[Episode
               fidelity: Path | None, offline: dict[str, Any] | None, figures: list[tuple[str, Path]],
               notes: list[str]) -> str:
     m0 = manifests[0]
-    title_arg = "" if title == "probeflow-eval report" else f" --title {shlex.quote(title)}"
+    command = command_line("report markdown", [("--out", out), ("--title", None if title == DEFAULT_TITLE else title),
+                                               ("--fidelity", fidelity)], positional=run_dirs)
     summaries = stats.summaries
     similarity = similarity_table(summaries)
     lines = [
@@ -149,8 +153,7 @@ def _markdown(run_dirs: list[Path], out: Path, title: str, records: list[Episode
         *[f"- `{m['command']}` (git {str(m.get('git_revision'))[:10]}, torch {m['versions'].get('torch')}, "
           f"mujoco {m['versions'].get('mujoco')}, {m['torch_threads']} torch thread(s), {m['hardware'].get('cpus')} CPUs)"
           for m in manifests],
-        f"- report: `probeflow-eval report markdown {' '.join(map(str, run_dirs))} --out {out}{title_arg}"
-        + (f" --fidelity {fidelity}`" if fidelity is not None else "`"),
+        f"- report: `{command}`",
         "",
     ]
     return "\n".join(lines)
@@ -396,6 +399,6 @@ def write_experts(data_dirs: list[Path], out: Path, *, overwrite: bool = False) 
     check_outputs([out], inputs=inputs, overwrite=overwrite)
     refuse_inside([out], data_dirs, "dataset")
     table = expert_table(data_dirs)
-    command = "probeflow-eval report experts " + " ".join(map(str, data_dirs)) + f" --out {out}"
+    command = command_line("report experts", [("--out", out)], positional=data_dirs)
     make_dir(out.parent)
     return write_text(out, f"# Expert success\n\n{table}\n\nMade with `{command}`.\n")

@@ -1,11 +1,16 @@
 """Flow-matching policies: the model contract, the policy adapter, reference models, training, checkpoints.
 
+>>> import numpy as np
 >>> from probeflow_eval.policies import load_policy, set_single_thread
 >>> set_single_thread()
->>> policy = load_policy("checkpoints/reach", solver="probeflow")   # a directory, or a bundled name
->>> policy.reset(seed=0, task="reach-v3")
->>> action = policy.act(obs)                                         # float32 [A]; replans every K steps
->>> policy.chunk_stats[-1]                                           # encoder_ms, solver_ms, total_ms, nfe, ...
+>>> policy = load_policy("metaworld_wall_multimodal", solver="probeflow")   # a bundled name, or a directory
+>>> policy.reset(seed=0, task="reach-wall-v3")
+>>> action = policy.act({"state": np.zeros(39, dtype=np.float32)})         # replans every K steps
+>>> action.shape, action.dtype
+((4,), dtype('float32'))
+>>> stats = policy.chunk_stats[-1]                                          # encoder_ms, solver_ms, total_ms, ...
+>>> stats.nfe, stats.steps, stats.calls
+(7.0, 6.0, 7)
 
 The contract
 ------------

@@ -1,9 +1,12 @@
 """The run layer: seeded multi-episode, multi-seed evaluation of one policy under several solvers.
 
+>>> import tempfile
 >>> from probeflow_eval.run import RunConfig, evaluate
->>> config = RunConfig.resolve(suite="metaworld_mt50", policy="metaworld_wall_multimodal",
-...                            solvers=["euler:n=10", "probeflow"], episodes=10, seeds="0,1,2")
->>> summaries = evaluate(config, "runs/mine", workers=2)
+>>> config = RunConfig.resolve(suite="metaworld_mt50", policy="metaworld_wall_multimodal", tasks="reach-wall-v3",
+...                            solvers=["euler:n=10", "probeflow"], episodes=1, seeds="0", max_steps=16)
+>>> summaries = evaluate(config, tempfile.mkdtemp(), workers=1, progress=False)   # workers=2: two processes
+>>> [(s.label, s.episodes, s.nfe) for s in summaries]   # NFE per chunk: ProbeFlow took 2 and 5
+[('euler:n=10', 1, 10.0), ('probeflow', 1, 3.5)]
 
 Modules, one concern each: ``config`` (what a run is, checked once), ``episode`` (one episode, no I/O),
 ``rundir`` (the on-disk format, the lock, resume), ``worker`` (units and the worker process), ``backends``

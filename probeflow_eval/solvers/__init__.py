@@ -1,8 +1,13 @@
 """Flow-matching ODE solvers: batched, per-sample step counts, honest NFE accounting.
 
+>>> import torch
 >>> from probeflow_eval.solvers import make_solver
 >>> solver = make_solver("probeflow:epsilon=0.008")
->>> out = solver.solve(velocity, x0, cond)      # out.x1, out.nfe, out.steps, out.similarity
+>>> velocity = lambda x, t, cond: cond - x            # any velocity(x, t, cond) -> v shaped like x
+>>> x0, cond = torch.randn(4, 16, 7), torch.zeros(4, 16, 7)
+>>> out = solver.solve(velocity, x0, cond)            # out.x1, out.nfe, out.steps, out.similarity
+>>> out.x1.shape, out.nfe.tolist(), out.steps.tolist()  # a straight field: S = 1, so N = n_min, finished from the probe
+(torch.Size([4, 16, 7]), [2, 2, 2, 2], [2, 2, 2, 2])
 
 A new solver is one small class in its own file, registered with ``@register_solver("name")``, plus its
 import line below.

@@ -223,10 +223,9 @@ def test_no_import_cycle_in_the_package():
         visit(name, [])
 
 
-def test_run_layer_functions_are_short():
+def test_package_functions_are_short():
     long = []
-    beside = ("records.py", "aggregate.py", "tables.py", "report.py")  # what the run layer writes and reads back
-    for path in [*(PACKAGE / "run").glob("*.py"), *(PACKAGE / name for name in beside)]:
+    for path in PACKAGE.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 60:
                 long.append(f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")

@@ -34,6 +34,20 @@ class ChunkStats:
     calls: int  #: sequential velocity calls (the latency-critical path)
 
 
+def _check_model(model: Any) -> None:
+    """The FlowModel protocol and its sizes, or a TypeError/ValueError saying what is missing."""
+    if not isinstance(model, FlowModel):
+        raise TypeError(
+            "model must offer encode(obs), velocity(x, t, cond), horizon and action_dim "
+            f"(the FlowModel protocol), got {type(model).__name__}"
+        )
+    sizes = {"horizon": model.horizon, "action_dim": model.action_dim,
+             "chunk_length": getattr(model, "chunk_length", model.horizon), "n_obs_steps": getattr(model, "n_obs_steps", 1)}
+    for name, value in sizes.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"model.{name} must be an int >= 1, got {value!r}")
+
+
 class FlowPolicy:
     """Turns a :class:`FlowModel` into a closed-loop policy with action chunking.
 
@@ -64,22 +78,11 @@ class FlowPolicy:
         state_index: Sequence[int] | None = None,
         device: torch.device | str | None = None,
     ) -> None:
-        if not isinstance(model, FlowModel):
-            raise TypeError(
-                "model must offer encode(obs), velocity(x, t, cond), horizon and action_dim "
-                f"(the FlowModel protocol), got {type(model).__name__}"
-            )
-        for attr in ("horizon", "action_dim"):
-            value = getattr(model, attr)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"model.{attr} must be an int >= 1, got {value!r}")
+        _check_model(model)
         self.model = model
         self.horizon, self.action_dim = model.horizon, model.action_dim
         chunk = getattr(model, "chunk_length", self.horizon)
         self.n_obs_steps = getattr(model, "n_obs_steps", 1)
-        for name, value in (("chunk_length", chunk), ("n_obs_steps", self.n_obs_steps)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"model.{name} must be an int >= 1, got {value!r}")
         k = chunk if n_action_steps is None else n_action_steps
         if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= chunk:
             bound = "horizon" if chunk == self.horizon else "chunk_length"

@@ -1,5 +1,6 @@
-"""The LIBERO suites and robosuite_tasks: task lists, the LIBERO protocol, seeding, episode ends, pixels, errors.
+"""The LIBERO suites and robosuite_tasks: task lists, the LIBERO protocol, init states, fixtures, pixels, errors.
 
+What every suite promises (env checker, seeding, clipping, truncation, option errors) is in test_env_contract.py.
 Each simulator env is built once per module (a LIBERO build takes 1-4 s on a 2-core CPU).
 """
 
@@ -8,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import io
 import sys
-import warnings
 
 import numpy as np
 import pytest
@@ -79,19 +79,12 @@ def test_unknown_task_suggests_the_close_one():
 @pytest.mark.parametrize(
     "options, match",
     [
-        ({"pixel": True}, "did you mean 'pixels'"),
         ({"camera": "agentview"}, "unknown option"),
-        ({"image_size": 0}, "image_size"),
-        ({"image_size": (64, 64, 3)}, "image_size"),
-        ({"max_episode_steps": 0}, "max_episode_steps"),
         ({"settle_steps": -1}, "settle_steps"),
-        ({"terminate_on_success": "yes"}, "terminate_on_success"),
         ({"pixels_wrist": 1}, "pixels_wrist"),
-        ({"render_mode": "human"}, "render_mode"),
-        ({"seed": -1}, "seed"),
     ],
 )
-def test_bad_options_are_errors(suite, task, options, match):
+def test_bad_robosuite_options_are_errors(suite, task, options, match):
     pytest.importorskip("gymnasium")  # options are checked before any simulator is imported
     with pytest.raises(ValueError, match=match):
         make_env(suite, task, **options)
@@ -107,7 +100,8 @@ def test_missing_simulator_names_the_extra(monkeypatch, suite, task):
 
 def test_libero_and_robosuite_options_differ_only_in_their_settle_steps():
     pytest.importorskip("gymnasium")
-    from probeflow_eval.envs.libero import LiberoOptions, RobosuiteOptions
+    from probeflow_eval.envs._robosuite import RobosuiteOptions
+    from probeflow_eval.envs.libero import LiberoOptions
 
     assert get_suite("libero_goal").Options is LiberoOptions
     assert get_suite("robosuite_tasks").Options is RobosuiteOptions
@@ -147,69 +141,45 @@ def env_of(envs, suite: str):
     return envs[suite]
 
 
-#: check_env resets the env a dozen times (settle steps included); with the build, over 5 s on 2 CPU cores for these
-_SLOW_TO_CHECK = ("libero_spatial", "libero_object", "libero_10", "libero_90")
-_CHECKED = [pytest.param(s, marks=pytest.mark.slow) if s in _SLOW_TO_CHECK else s for s in SUITES]
+#: One LIBERO suite of each kind of scene used below, and robosuite's own tasks (the layout code is shared).
+_LAYOUT_SUITES = ("libero_spatial", "libero_goal", "libero_10", "robosuite_tasks")
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("suite", _CHECKED)
-def test_passes_gymnasium_env_checker(envs, suite):
-    from gymnasium.utils.env_checker import check_env
-
+@pytest.mark.parametrize("suite", _LAYOUT_SUITES)
+def test_state_layout_names_the_state(envs, suite):
     env = env_of(envs, suite)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # the checker reports most problems as warnings
-        # Object poses are unbounded; that is their real space, not a bug.
-        warnings.filterwarnings("ignore", message=".*Box observation space m..imum value is -?infinity")
-        warnings.filterwarnings("ignore", message=".*is different from the unwrapped version")  # the stack, on purpose
-        check_env(env, skip_render_check=True)
-
-
-@pytest.mark.sim
-@pytest.mark.parametrize("suite", SUITES)
-def test_interface(envs, suite):
-    env = env_of(envs, suite)
-    obs, info = env.reset(seed=1)
-    assert set(obs) == {"state"} and obs["state"].dtype == np.float32 and env.observation_space.contains(obs)
+    obs, _ = env.reset(seed=1)
     layout = env.unwrapped.state_layout
     assert obs["state"].shape == (sum(n for _, n in layout),)
     assert [k for k, _ in layout[:3]] == ["robot0_eef_pos", "robot0_eef_axis_angle", "robot0_gripper_qpos"]
-    assert info["is_success"] is False and info["instruction"] == env.instruction
-    assert env.instruction == get_suite(suite).instruction(env.unwrapped.task) and env.unwrapped.suite == suite
-    assert env.action_space.shape == (7,) and env.action_space.dtype == np.float32
-    result = env.step(np.zeros(7, np.float32))
-    assert len(result) == 5  # robosuite's (obs, reward, done, info) becomes Gymnasium's five values
-    obs, reward, terminated, truncated, info = result
-    assert env.observation_space.contains(obs) and isinstance(reward, float)
-    assert terminated is False and truncated is False
-    assert info["is_success"] is False and info["instruction"] == env.instruction
-    assert len(env.unwrapped._robosuite.step(np.zeros(7))) == 4  # what the sim itself returns
+    assert env.action_space.shape == (7,)
+    assert len(env.unwrapped._robosuite.step(np.zeros(7))) == 4  # robosuite's own 4-tuple, made Gymnasium's 5
 
 
 @pytest.mark.sim
 @pytest.mark.parametrize("suite", ["libero_spatial", "libero_goal", "robosuite_tasks"])
-def test_same_seed_same_scene_and_trajectory(envs, suite):
+def test_same_seed_same_fixture_placement(envs, suite):
+    """Fixtures are placed through the model's body_pos, not the state (that the states repeat is the contract's)."""
     env = env_of(envs, suite)
     model = env.unwrapped._robosuite.sim.model
     np.random.seed(1)
-    first, layout = rollout(env, seed=3), model.body_pos.copy()  # fixtures are placed via body_pos, not state
+    env.reset(seed=3)
+    layout = model.body_pos.copy()
     rollout(env, seed=4, actions=-ACTIONS[:10])  # an episode in between must leave no trace
     np.random.seed(2)  # nor may numpy's global RNG matter
-    again = rollout(env, seed=3)
-    np.testing.assert_array_equal(first, again)
+    env.reset(seed=3)
     np.testing.assert_array_equal(layout, model.body_pos)
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("suite", ["libero_spatial", "libero_10", "robosuite_tasks"])
-def test_different_seeds_different_scenes(envs, suite):
+@pytest.mark.parametrize("suite", ["libero_spatial", "libero_10"])
+def test_seed_picks_the_init_state(envs, suite):
     env = env_of(envs, suite)
     (a, info_a), (b, info_b) = env.reset(seed=10), env.reset(seed=11)
     assert not np.array_equal(a["state"][8:], b["state"][8:]), "object poses"
-    if suite != "robosuite_tasks":
-        assert (info_a["init_state"], info_b["init_state"]) == (10, 11)
-        assert env.reset(seed=61)[1]["init_state"] == 11  # seed s uses init state s % 50
+    assert (info_a["init_state"], info_b["init_state"]) == (10, 11)
+    assert env.reset(seed=61)[1]["init_state"] == 11  # seed s uses init state s % 50
 
 
 @pytest.mark.sim
@@ -217,43 +187,14 @@ def test_seedless_resets_walk_through_the_init_states(envs):
     env = env_of(envs, "libero_spatial")
     starts = [env.reset(seed=48)] + [env.reset() for _ in range(2)]
     assert [info["init_state"] for _, info in starts] == [48, 49, 0]
-    replay = [env.reset(seed=48)] + [env.reset() for _ in range(2)]
-    np.testing.assert_array_equal(
-        np.stack([obs["state"] for obs, _ in starts]), np.stack([obs["state"] for obs, _ in replay])
-    )
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("suite", ["libero_goal", "robosuite_tasks"])
-def test_global_numpy_rng_untouched(envs, suite):
-    env = env_of(envs, suite)
-    np.random.seed(123)
-    before = np.random.get_state()
-    rollout(env, seed=None, actions=ACTIONS[:5])
-    rollout(env, seed=7, actions=ACTIONS[:5])
-    after = np.random.get_state()
-    assert before[0] == after[0] and before[2:] == after[2:]
-    np.testing.assert_array_equal(before[1], after[1])
-
-
-@pytest.mark.sim
-def test_actions_are_clipped_into_the_box(envs):
+def test_bad_reset_seed_is_a_value_error(envs):
+    """robosuite-based envs check reset's seed themselves (MetaWorld's leaves it to Gymnasium, another error)."""
     env = env_of(envs, "robosuite_tasks")
-    big = np.array([5, -5, 5, 5, -5, 5, 5], np.float32)
-    np.testing.assert_array_equal(rollout(env, 2, [big] * 3), rollout(env, 2, [np.clip(big, -1, 1)] * 3))
-
-
-@pytest.mark.sim
-@pytest.mark.parametrize("action", [np.zeros(4), np.zeros((1, 7)), np.array([0, 0, np.nan, 0, 0, 0, 0])])
-def test_malformed_actions_and_seeds_are_errors(envs, action):
-    env = env_of(envs, "robosuite_tasks")
-    env.reset(seed=0)
-    with pytest.raises(ValueError, match="action"):
-        env.step(action)
     with pytest.raises(ValueError, match="seed"):
         env.reset(seed=-1)
-    with pytest.raises(ValueError, match="options"):
-        env.reset(options={"init_state": 3})
 
 
 @pytest.fixture(scope="module")
@@ -263,27 +204,6 @@ def drawer():
     env = make_env("libero_goal", DRAWER, max_episode_steps=10, settle_steps=0)
     yield env
     env.close()
-
-
-@pytest.mark.sim
-def test_default_step_limits_and_settle_steps(envs):
-    for suite, steps in {"libero_spatial": 220, "libero_goal": 300, "libero_10": 520, "robosuite_tasks": 400}.items():
-        options = env_of(envs, suite).unwrapped.options
-        assert options.max_episode_steps == steps
-        assert options.settle_steps == (0 if suite == "robosuite_tasks" else 10)
-
-
-@pytest.mark.sim
-def test_truncates_at_max_episode_steps(drawer):
-    from gymnasium.error import ResetNeeded
-
-    drawer.reset(seed=0)
-    ends = [drawer.step(np.zeros(7, np.float32))[2:4] for _ in range(10)]
-    assert ends == [(False, False)] * 9 + [(False, True)]
-    with pytest.raises(ResetNeeded):
-        drawer.step(np.zeros(7, np.float32))
-    drawer.reset()
-    assert drawer.step(np.zeros(7, np.float32))[3] is False
 
 
 @pytest.mark.sim

@@ -1,8 +1,10 @@
-"""The env-suite layer and the MetaWorld MT50 wrapper: interface, seeding, episode ends, errors."""
+"""The env-suite layer, the shared wrappers and the MetaWorld MT50 wrapper: tasks, groups, options, episode ends.
+
+What every suite promises (env checker, seeding, clipping, truncation, option errors) is in test_env_contract.py.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import warnings
@@ -11,7 +13,6 @@ import numpy as np
 import pytest
 
 from probeflow_eval.envs import (
-    SUITES,
     MissingDependencyError,
     get_suite,
     list_suites,
@@ -46,19 +47,6 @@ def rollout(env, seed: int | None, actions=ACTIONS) -> np.ndarray:
 
 def test_registry_lists_metaworld():
     assert "metaworld_mt50" in list_suites()
-
-
-@pytest.mark.parametrize("name", SUITES.names())
-def test_every_suite_is_consistent(name):
-    pytest.importorskip("gymnasium")
-    suite = get_suite(name)
-    tasks = suite.tasks()
-    assert suite.name == name
-    assert len(tasks) == len(set(tasks)) > 0
-    for group, members in suite.groups().items():
-        assert group not in tasks, f"group {group!r} shadows a task"
-        assert members and set(members) <= set(tasks), group
-    assert all(suite.instruction(t).strip() for t in tasks)
 
 
 def test_list_tasks_has_50_unique_v3_names():
@@ -114,28 +102,11 @@ def test_unknown_task_suggests_the_close_one():
         make_env(SUITE, "reach-v2")
 
 
-@pytest.mark.parametrize(
-    "options, match",
-    [
-        ({"pixel": True}, "did you mean 'pixels'"),
-        ({"camera": "front"}, "camera must be one of"),
-        ({"image_size": 0}, "image_size"),
-        ({"image_size": (64, 64, 3)}, "image_size"),
-        ({"max_episode_steps": 0}, "max_episode_steps"),
-        ({"terminate_on_success": "yes"}, "terminate_on_success"),
-        ({"render_mode": "human"}, "render_mode"),
-    ],
-)
-def test_bad_options_are_errors(options, match):
-    pytest.importorskip("metaworld")
-    with pytest.raises(ValueError, match=match):
-        make_env(SUITE, "reach-v3", **options)
-
-
-def test_bad_seed_is_an_error():
-    pytest.importorskip("metaworld")
-    with pytest.raises(ValueError, match="seed"):
-        make_env(SUITE, "reach-v3", seed=-1)
+def test_bad_camera_is_an_error():
+    """The options every suite takes are checked in test_env_contract.py; the camera is MetaWorld's own."""
+    pytest.importorskip("gymnasium")
+    with pytest.raises(ValueError, match="camera must be one of"):
+        make_env(SUITE, "reach-v3", camera="front")
 
 
 def test_missing_gymnasium_names_the_extra(monkeypatch):
@@ -153,25 +124,6 @@ def test_missing_metaworld_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "metaworld", None)
     with pytest.raises(MissingDependencyError, match=r"pip install 'probeflow-eval\[metaworld\]'"):
         make_env(SUITE, "reach-v3")
-
-
-@pytest.mark.parametrize("name", SUITES.names())
-def test_every_suite_declares_its_options_once(name):
-    """An option is one documented dataclass field; make_env takes exactly those (checked before any sim)."""
-    pytest.importorskip("gymnasium")
-    from probeflow_eval.envs import EnvOptions
-
-    suite = get_suite(name)
-    assert issubclass(suite.Options, EnvOptions) and dataclasses.is_dataclass(suite.Options)
-    docs = suite.Options.docs()
-    assert set(docs) >= {"pixels", "image_size", "max_episode_steps", "terminate_on_success", "render_mode"}
-    assert all(doc.strip() for doc in docs.values())
-    with pytest.raises(ValueError, match="expected one of: " + ", ".join(docs) + "$"):
-        make_env(name, suite.tasks()[0], no_such_option=1)
-    defaults = suite.parse_options()
-    assert defaults.max_episode_steps == suite.default_max_steps() and defaults.image_size == (128, 128)
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        defaults.pixels = True
 
 
 def test_options_are_normalised_and_checked_where_they_are_built():
@@ -290,47 +242,15 @@ def env():
     env.close()
 
 
-@pytest.fixture(scope="module")
-def short_env():
-    pytest.importorskip("metaworld")
-    env = make_env(SUITE, "reach-v3", max_episode_steps=5)
-    yield env
-    env.close()
-
-
-@pytest.mark.sim
-def test_passes_gymnasium_env_checker(env):
-    from gymnasium.utils.env_checker import check_env
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # the checker reports most problems as warnings
-        # MetaWorld leaves object slots of its state unbounded; that is its real space, not a bug.
-        warnings.filterwarnings("ignore", message=".*Box observation space m..imum value is -?infinity")
-        warnings.filterwarnings("ignore", message=".*is different from the unwrapped version")  # the stack, on purpose
-        check_env(env, skip_render_check=True)
-        check_env(env.unwrapped, skip_render_check=True)  # the adapter alone is an env too
-
-
 @pytest.mark.sim
 def test_interface(env):
+    """MetaWorld's own shapes and info; what every suite shares is in test_env_contract.py."""
     obs, info = env.reset(seed=1)
-    assert set(obs) == {"state"} and obs["state"].dtype == np.float32 and obs["state"].shape == (39,)
-    assert env.observation_space.contains(obs)
+    assert obs["state"].shape == (39,) and env.action_space.shape == (4,)
     assert info == {"is_success": False, "instruction": env.instruction}
     assert env.instruction == "pick up the puck and place it at the goal"
-    obs, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
-    assert env.observation_space.contains(obs) and isinstance(reward, float)
-    assert info["is_success"] is False and info["instruction"] == env.instruction
+    obs, *_ = env.step(np.zeros(4, np.float32))
     assert np.any(obs["state"][-3:] != 0), "the goal must be observable (MT setting)"
-
-
-@pytest.mark.sim
-def test_same_seed_same_scene_and_trajectory(env):
-    first = rollout(env, seed=3)
-    rollout(env, seed=4)  # an episode in between must leave no trace
-    env.reset()
-    again = rollout(env, seed=3)
-    np.testing.assert_array_equal(first, again)
 
 
 @pytest.mark.sim
@@ -338,64 +258,6 @@ def test_different_seeds_move_object_and_goal(env):
     a, b = env.reset(seed=10)[0]["state"], env.reset(seed=11)[0]["state"]
     assert not np.array_equal(a[4:7], b[4:7]), "object position"
     assert not np.array_equal(a[-3:], b[-3:]), "goal position"
-
-
-@pytest.mark.sim
-def test_seedless_resets_continue_the_env_rng(env):
-    starts = [env.reset(seed=5)[0]["state"]] + [env.reset()[0]["state"] for _ in range(2)]
-    assert not np.array_equal(starts[0], starts[1]) and not np.array_equal(starts[1], starts[2])
-    replay = [env.reset(seed=5)[0]["state"]] + [env.reset()[0]["state"] for _ in range(2)]
-    np.testing.assert_array_equal(np.stack(starts), np.stack(replay))
-
-
-@pytest.mark.sim
-def test_make_env_seed_sets_the_first_reset():
-    pytest.importorskip("metaworld")
-    seeded, other = make_env(SUITE, "push-v3", seed=21), make_env(SUITE, "push-v3")
-    try:
-        np.testing.assert_array_equal(seeded.reset()[0]["state"], other.reset(seed=21)[0]["state"])
-        assert not np.array_equal(seeded.reset()[0]["state"], other.reset(seed=21)[0]["state"])
-    finally:
-        seeded.close()
-        other.close()
-
-
-@pytest.mark.sim
-def test_global_numpy_rng_untouched(env):
-    np.random.seed(123)
-    before = np.random.get_state()
-    rollout(env, seed=None, actions=ACTIONS[:10])
-    rollout(env, seed=7, actions=ACTIONS[:10])
-    after = np.random.get_state()
-    assert before[0] == after[0] and before[2:] == after[2:]
-    np.testing.assert_array_equal(before[1], after[1])
-
-
-@pytest.mark.sim
-def test_actions_are_clipped_into_the_box(env):
-    big = np.array([5.0, -5.0, 5.0, 5.0], np.float32)
-    np.testing.assert_array_equal(rollout(env, 2, [big] * 3), rollout(env, 2, [np.clip(big, -1, 1)] * 3))
-
-
-@pytest.mark.sim
-@pytest.mark.parametrize("action", [np.zeros(3), np.zeros((1, 4)), np.array([0, 0, np.nan, 0])])
-def test_malformed_actions_are_errors(env, action):
-    env.reset(seed=0)
-    with pytest.raises(ValueError, match="action"):
-        env.step(action)
-
-
-@pytest.mark.sim
-def test_truncates_at_max_episode_steps(short_env):
-    from gymnasium.error import ResetNeeded
-
-    short_env.reset(seed=0)
-    ends = [short_env.step(np.zeros(4, np.float32))[2:4] for _ in range(5)]
-    assert ends == [(False, False)] * 4 + [(False, True)]
-    with pytest.raises(ResetNeeded):
-        short_env.step(np.zeros(4, np.float32))
-    short_env.reset()
-    assert short_env.step(np.zeros(4, np.float32))[3] is False
 
 
 @pytest.mark.sim

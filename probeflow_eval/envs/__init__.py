@@ -33,8 +33,8 @@ from probeflow_eval.envs._suite import (
     MissingDependencyError,
     Suite,
     get_suite,
+    import_optional,
     register_suite,
-    require,
 )
 
 if TYPE_CHECKING:
@@ -43,14 +43,14 @@ if TYPE_CHECKING:
 
 @register_suite("metaworld_mt50")
 def _metaworld_mt50() -> Suite:
-    require("gymnasium", extra="metaworld")  # the wrapper module subclasses gymnasium.Env
+    import_optional("gymnasium", extra="metaworld")  # the wrapper module subclasses gymnasium.Env
     from probeflow_eval.envs.metaworld import MetaWorldSuite
 
     return MetaWorldSuite()
 
 
 def _libero(name: str) -> Suite:
-    require("gymnasium", extra="libero")  # task lists are static; the sim is imported when an env is built
+    import_optional("gymnasium", extra="libero")  # task lists are static; the sim is imported when an env is built
     from probeflow_eval.envs.libero import LiberoSuite
 
     return LiberoSuite(name)
@@ -83,7 +83,7 @@ def _libero_90() -> Suite:
 
 @register_suite("robosuite_tasks")
 def _robosuite_tasks() -> Suite:
-    require("gymnasium", extra="libero")
+    import_optional("gymnasium", extra="libero")
     from probeflow_eval.envs.robosuite_tasks import RobosuiteSuite
 
     return RobosuiteSuite()
@@ -114,10 +114,10 @@ __all__ = [
     "MissingDependencyError",
     "Suite",
     "get_suite",
+    "import_optional",
     "list_suites",
     "list_tasks",
     "make_env",
     "register_suite",
-    "require",
     "resolve_tasks",
 ]

@@ -28,8 +28,9 @@ class MissingDependencyError(ImportError):
     """An optional simulator package is not installed; the message names the pip extra that installs it."""
 
 
-def require(module: str, *, extra: str) -> ModuleType:
-    """Import ``module`` or fail with the ``pip install 'probeflow-eval[extra]'`` line that provides it."""
+def import_optional(module: str, *, extra: str) -> ModuleType:
+    """Import the optional dependency ``module``, or fail with the ``pip install 'probeflow-eval[extra]'`` line that
+    provides it (the solvers' ``require`` is a different thing: a check of an option's value)."""
     try:
         return importlib.import_module(module)
     except ModuleNotFoundError as err:

@@ -11,14 +11,17 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from probeflow_eval.envs._options import EnvOptions, check_seed, option
-from probeflow_eval.envs._suite import Suite, require
+from probeflow_eval.envs._suite import Suite, import_optional
+
+if TYPE_CHECKING:
+    from probeflow_eval.experts import BaseExpert
 
 EXTRA = "metaworld"
 
@@ -108,10 +111,6 @@ _UPSIDE_DOWN = frozenset({"corner", "corner2", "corner3", "corner4"})
 _CORNER2_POS = (0.75, 0.075, 0.7)
 
 
-class Expert(Protocol):
-    def get_action(self, obs: np.ndarray) -> np.ndarray: ...
-
-
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class MetaWorldOptions(EnvOptions):
     """``make_env("metaworld_mt50", task, **options)``."""
@@ -148,10 +147,10 @@ class MetaWorldSuite(Suite):
         return MetaWorldEnv(task, options, seed=seed)
 
 
-def expert_policy(task: str) -> Expert:
+def expert_policy(task: str) -> BaseExpert:
     """MetaWorld's scripted policy for ``task``; it acts on ``obs["state"]`` (the raw 39-dim observation)."""
     MetaWorldSuite().check_task(task)
-    require("metaworld", extra=EXTRA)
+    import_optional("metaworld", extra=EXTRA)
     from metaworld.policies import ENV_POLICY_MAP
 
     return ENV_POLICY_MAP[task]()
@@ -161,7 +160,7 @@ def _build_sim(task: str, camera: str | None, size: tuple[int, int]) -> Any:
     """One MetaWorld env set up for seeded, goal-observable, ever-changing scenes and no horizon of its own."""
     if sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; read when mujoco is imported
-    require("metaworld", extra=EXTRA)
+    import_optional("metaworld", extra=EXTRA)
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
     height, width = size

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from probeflow_eval.envs._suite import Suite, require
-from probeflow_eval.envs.libero import EXTRA, RobosuiteEnv, RobosuiteOptions
+from probeflow_eval.envs._robosuite import EXTRA, RobosuiteEnv, RobosuiteOptions
+from probeflow_eval.envs._suite import Suite, import_optional
 
 #: robosuite env name -> instruction. Three of robomimic's tasks (Lift, Can, Square), plus Stack and Door.
 INSTRUCTIONS: dict[str, str] = {
@@ -58,7 +58,7 @@ class RobosuiteTaskEnv(RobosuiteEnv):
         super().__init__(instruction=INSTRUCTIONS[task], options=options, seed=seed)
 
     def _build(self, offscreen: bool) -> Any:
-        robosuite = require("robosuite", extra=EXTRA)
+        robosuite = import_optional("robosuite", extra=EXTRA)
 
         return robosuite.make(
             self.task,

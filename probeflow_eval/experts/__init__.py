@@ -44,10 +44,14 @@ if TYPE_CHECKING:
 
 
 class BaseExpert(Protocol):
+    """A suite's own scripted expert (MetaWorld's policies, :mod:`probeflow_eval.experts.libero`): state -> action."""
+
     def get_action(self, state: np.ndarray) -> np.ndarray: ...
 
 
 class Expert(Protocol):
+    """An expert style as collection drives it (``make_expert``): ``reset`` at each episode picks ``mode``."""
+
     n_modes: int
     mode: int
 

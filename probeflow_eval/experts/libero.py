@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from probeflow_eval.envs.libero import TASKS
+from probeflow_eval.envs.libero import TASKS, benchmark_task
 
 if TYPE_CHECKING:
     import gymnasium
@@ -97,16 +97,7 @@ PLACE_PREDICATES = ("in", "on")
 @functools.cache
 def _bddl_goals(suite: str, task: str) -> tuple[tuple[str, ...], ...]:
     """Every clause of the task's BDDL goal, e.g. (('on', 'akita_black_bowl_1', 'plate_1'),)."""
-    import contextlib
-    import io
-    import os
-
-    from libero.libero import benchmark, get_libero_path
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        bench = benchmark.get_benchmark_dict()[suite]()
-    info = bench.get_task(bench.get_task_names().index(task))
-    path = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
+    path = benchmark_task(suite, task).bddl_file
     with open(path) as f:
         text = f.read()
     goal = re.search(r"\(:goal\s*\(And((?:\s*\([^()]*\))+)\s*\)", text, re.IGNORECASE)
@@ -148,6 +139,24 @@ class _Step:
     tgt: np.ndarray
     goal: np.ndarray  #: where the hand should go
     grip: float  #: -1 open, +1 close, 0 hold
+
+
+def _positions(offsets: dict[str, slice]) -> list[str]:
+    """The layout's object position entries (``{name}_pos``), without the hand's and the relative ones."""
+    return [k for k in offsets if k.endswith("_pos") and "_to_" not in k and k != "robot0_eef_pos"]
+
+
+def _offsets(layout: Sequence[tuple[str, int]], *objects: str) -> dict[str, slice]:
+    """Entry name -> its slice of the state; a ValueError naming the layout's objects if one of ``objects`` is not."""
+    offsets, i = {}, 0
+    for name, width in layout:
+        offsets[name] = slice(i, i + width)
+        i += width
+    for name in objects:
+        if f"{name}_pos" not in offsets:
+            names = sorted(k[:-4] for k in offsets if k.endswith("_pos") and "_to_" not in k)
+            raise ValueError(f"object {name!r} is not in the state layout; it has {', '.join(names)}")
+    return offsets
 
 
 class LiberoPickPlaceExpert:
@@ -194,14 +203,7 @@ class LiberoPickPlaceExpert:
         #: first hover over the object's centre, then move over the grasp point: the two rim modes then share their
         #: path up to that point and branch there, where their average is a grasp at the centre
         self.centre_first = centre_first
-        offsets, i = {}, 0
-        for name, width in layout:
-            offsets[name] = slice(i, i + width)
-            i += width
-        for name in (obj, target):
-            if f"{name}_pos" not in offsets:
-                objects = sorted(k[:-4] for k in offsets if k.endswith("_pos") and "_to_" not in k)
-                raise ValueError(f"object {name!r} is not in the state layout; it has {', '.join(objects)}")
+        offsets = _offsets(layout, obj, target)
         self.obj, self.target, self.kind = obj, target, kind
         self._obj, self._tgt = offsets[f"{obj}_pos"], offsets[f"{target}_pos"]
         if self.yaw and "robot0_eef_axis_angle" not in offsets:
@@ -220,11 +222,7 @@ class LiberoPickPlaceExpert:
         self.aperture = None if width is None or aperture_margin is None else width + aperture_margin
         self.max_retries = max_retries
         self.slack_x = GRASP_SLACK_X.get(re.sub(r"_\d+$", "", obj), 0.0)
-        self._others = [
-            offsets[k]
-            for k in offsets
-            if k.endswith("_pos") and "_to_" not in k and k not in ("robot0_eef_pos", f"{obj}_pos", f"{target}_pos")
-        ]
+        self._others = [offsets[k] for k in _positions(offsets) if k not in (f"{obj}_pos", f"{target}_pos")]
         self.mode = 0
         self._last: np.ndarray | None = None
         self._init(None)

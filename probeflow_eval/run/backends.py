@@ -53,7 +53,7 @@ def _local(workers: int, run_dir: Path | None) -> Backend:
 
 @BACKENDS.register("ray")
 def _ray(workers: int, run_dir: Path | None) -> Backend:
-    from probeflow_eval.envs import require
+    from probeflow_eval.envs import import_optional as require
 
     require("ray", extra="ray")
     from probeflow_eval.run._ray import RayBackend

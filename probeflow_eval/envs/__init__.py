@@ -2,9 +2,15 @@
 
 >>> from probeflow_eval.envs import make_env, resolve_tasks
 >>> env = make_env("metaworld_mt50", "reach-v3", seed=0)
->>> obs, info = env.reset()          # obs["state"]: float32 (39,); info["instruction"]: "reach the goal position"
->>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())   # info["is_success"]
->>> resolve_tasks("metaworld_mt50", "mt10,hard")
+>>> obs, info = env.reset()
+>>> obs["state"].shape, obs["state"].dtype, info["instruction"]
+((39,), dtype('float32'), 'reach the goal position')
+>>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+>>> bool(info["is_success"])
+False
+>>> tasks = resolve_tasks("metaworld_mt50", "mt10,hard")   # groups and task names, in order, once each
+>>> len(tasks), tasks[:2]
+(14, ['reach-v3', 'push-v3'])
 
 Every suite gives: a ``Dict`` observation with ``state`` (float32) and, with ``pixels=True``, ``pixels``
 (uint8 H x W x 3); actions in a float32 ``Box(-1, 1)`` (clipped); ``info["is_success"]`` and

@@ -23,11 +23,15 @@ the data are balanced and the mode cannot be read off the scene.
 An expert is built for the env it acts in (``make_expert(style, env)``): it reads the task and, for LIBERO, the
 state layout off ``env.unwrapped``, so no second simulator is built.
 
+>>> from probeflow_eval.envs import make_env
+>>> from probeflow_eval.experts import make_expert
 >>> env = make_env("metaworld_mt50", "reach-wall-v3")
 >>> expert = make_expert("wall_detour", env)
 >>> obs, _ = env.reset(seed=0)
 >>> expert.reset(obs["state"], episode=3)          # mode = 3 % 2
 >>> action = expert.get_action(obs["state"])
+>>> action.shape
+(4,)
 """
 
 from __future__ import annotations

@@ -16,10 +16,14 @@ a turn about z when ``yaw_deg`` is set. Descents end within a tolerance or when 
 object or the table); while holding, the controller lags ~1 cm under the load, so the carry phases use looser
 tolerances.
 
->>> env = make_env("libero_object", task, seed=0)
+>>> from probeflow_eval.envs import get_suite, make_env
+>>> from probeflow_eval.experts.libero import libero_base_expert
+>>> env = make_env("libero_object", get_suite("libero_object").tasks()[0], seed=0)
 >>> expert = libero_base_expert(env)          # reads the task and env.unwrapped.state_layout
 >>> obs, _ = env.reset(); expert.reset(obs["state"], episode=0)
 >>> action = expert.get_action(obs["state"])
+>>> action.shape
+(7,)
 
 Bowls are gripped by the rim, at its +y end by default (``rim_side``): the fingers close along world y, so they
 straddle the bowl's wall only at its two y-ends. The ``bowl_rim`` expert style uses both ends as two modes, after

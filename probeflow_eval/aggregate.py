@@ -210,7 +210,7 @@ def _solver(spec: str) -> Solver | None:
         return None
 
 
-def family(spec: str) -> str:
+def solver_family(spec: str) -> str:
     """The registry name a spec belongs to (``euler``, ``probeflow``, ...): solvers of one family form a curve.
     A spec this install cannot build is a family of its own."""
     solver = _solver(spec)

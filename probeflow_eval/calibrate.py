@@ -49,7 +49,7 @@ class Measured:
         return self.error_mean if statistic == "mean" else self.error_p95
 
 
-class Data:
+class SeedChunks:
     """One seed split's chunks: the replay, the reference actions and Euler-1..50's per-chunk errors."""
 
     def __init__(self, replay: Replay, reference: str) -> None:
@@ -62,24 +62,24 @@ class Data:
         return Measured.of(make_solver(spec).spec, nfe.double().numpy(), rms_error(x1, self.reference))
 
 
-Family = Callable[[Data, str], list[str]]  # (fit data, base spec) -> candidate specs
+Family = Callable[[SeedChunks, str], list[str]]  # (fit data, base spec) -> candidate specs
 FAMILIES: Registry[Family] = Registry("calibration family")
 
 
 @FAMILIES.register("euler")
-def _euler(data: Data, base: str) -> list[str]:
+def _euler(data: SeedChunks, base: str) -> list[str]:
     return [f"euler:n={n}" for n in range(1, ORACLE_MAX_STEPS + 1)]
 
 
 @FAMILIES.register("probeflow")
-def _probeflow(data: Data, base: str) -> list[str]:
+def _probeflow(data: SeedChunks, base: str) -> list[str]:
     base = base or "probeflow"
     sep = "," if ":" in base else ":"
     return [f"{base}{sep}epsilon={eps:.3g}" for eps in np.geomspace(2e-4, 0.2, 31)]
 
 
 @FAMILIES.register("probe_table")
-def _probe_table(data: Data, base: str) -> list[str]:
+def _probe_table(data: SeedChunks, base: str) -> list[str]:
     similarity = _similarities(data.replay)
     tolerances = np.geomspace(data.euler[-1].mean(), data.euler[0].mean(), 16)
     return sorted({fit_table(similarity, data.euler, float(tol)) for tol in tolerances})
@@ -149,10 +149,10 @@ def calibrate(run: Path, family: str, *, tolerance: float | None = None, nfe_bud
 
     proposer = check_request(family, tolerance, nfe_budget, statistic, base, fit_seeds, test_seeds, reference)
     recorded = RecordedRun.open(Path(run))
-    fit_seeds, test_seeds = _split(recorded, fit_seeds, test_seeds, source_solver)
+    fit_seeds, test_seeds = _fit_and_test(recorded, fit_seeds, test_seeds, source_solver)
     set_single_thread()
-    fit = Data(recorded.replay(fit_seeds, source_solver, flag="--fit-seeds"), reference)
-    test = Data(recorded.replay(test_seeds, source_solver, flag="--test-seeds"), reference)
+    fit = SeedChunks(recorded.replay(fit_seeds, source_solver, flag="--fit-seeds"), reference)
+    test = SeedChunks(recorded.replay(test_seeds, source_solver, flag="--test-seeds"), reference)
     measured = [fit.measure(spec) for spec in proposer(fit, base)]
     chosen = pick(measured, statistic, tolerance, nfe_budget)
     rule = f"{statistic} error <= {tolerance:g}" if tolerance is not None else f"mean NFE <= {nfe_budget:g}"
@@ -206,7 +206,7 @@ def _check_base(family: str, base: str) -> None:
         make_solver(spec)
 
 
-def _split(recorded: RecordedRun, fit_seeds: Sequence[int] | None, test_seeds: Sequence[int] | None,
+def _fit_and_test(recorded: RecordedRun, fit_seeds: Sequence[int] | None, test_seeds: Sequence[int] | None,
            source_solver: str | None) -> tuple[list[int], list[int]]:
     """The fit and test seeds (defaults: all but the last, the last), checked against the seeds with chunks."""
     seeds = recorded.seeds(source_solver)

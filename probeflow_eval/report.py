@@ -20,7 +20,7 @@ from probeflow_eval.aggregate import (
     analyze,
     euler_steps,
     expert_success,
-    family,
+    solver_family,
 )
 from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.run.rundir import labels_of, read_run
@@ -275,7 +275,7 @@ def _pareto_plot(plt: Any, summaries: list[SolverSummary], dominated: set[str]) 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     families: dict[str, list[SolverSummary]] = {}
     for s in summaries:
-        families.setdefault(family(s.solver), []).append(s)
+        families.setdefault(solver_family(s.solver), []).append(s)
     for name, members in families.items():
         members = sorted(members, key=lambda s: (s.nfe, euler_steps(s.solver) or 0))
         line, = ax.plot([s.nfe for s in members], [100 * s.success_mean for s in members], "-", alpha=0.6,

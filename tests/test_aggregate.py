@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from probeflow_eval.aggregate import euler_steps, expert_success, family, group_summaries, summarize, wilson
+from probeflow_eval.aggregate import euler_steps, expert_success, group_summaries, solver_family, summarize, wilson
 from probeflow_eval.data import TaskDemos
 from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.tables import expert_success_table, group_table, markdown_table, per_task_table
@@ -80,7 +80,7 @@ def test_no_group_table_for_tasks_of_one_group_and_many_tasks_turn_the_task_tabl
     ("nosuch:n=3", "nosuch:n=3", None),  # a solver this install cannot build: a family of its own, no Euler
 ])
 def test_families_and_euler_steps_come_from_the_solver_registry(spec, name, n):
-    assert (family(spec), euler_steps(spec)) == (name, n)
+    assert (solver_family(spec), euler_steps(spec)) == (name, n)
 
 
 def demos(task: str, success: list[bool], mode: list[int], seed: list[int]) -> TaskDemos:

@@ -198,7 +198,7 @@ def export_policy(path_or_name: str | Path, out: str | Path, weights_dtype: str 
     return save_policy(model, normalizer, config, out, weights_dtype=weights_dtype, card=text)
 
 
-def load_policy(
+def load_checkpoint_policy(
     path_or_name: str | Path,
     solver: SolverLike = "euler:n=10",
     device: str | torch.device = "cpu",

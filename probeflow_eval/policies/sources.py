@@ -140,9 +140,9 @@ class CheckpointSource:
                           n_action_steps=config.n_action_steps, suite=(config.dataset or {}).get("suite"))
 
     def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None) -> Any:
-        from probeflow_eval.policies.checkpoint import load_policy
+        from probeflow_eval.policies.checkpoint import load_checkpoint_policy
 
-        return load_policy(ref, solver=solver, device=device, n_action_steps=n_action_steps)
+        return load_checkpoint_policy(ref, solver=solver, device=device, n_action_steps=n_action_steps)
 
 
 POLICY_SOURCES.register(NATIVE)(CheckpointSource())

@@ -53,9 +53,9 @@ def _local(workers: int, run_dir: Path | None) -> Backend:
 
 @BACKENDS.register("ray")
 def _ray(workers: int, run_dir: Path | None) -> Backend:
-    from probeflow_eval.envs import import_optional as require
+    from probeflow_eval.envs import import_optional
 
-    require("ray", extra="ray")
+    import_optional("ray", extra="ray")
     from probeflow_eval.run._ray import RayBackend
 
     return RayBackend(workers, run_dir)

@@ -39,9 +39,11 @@ lerobot: $(LEROBOT_VENV)/.installed
 run: $(VENV)/.installed
 	$(VENV)/bin/probeflow-eval run --workers 2 --out runs/default
 
-# The main suite in .venv, then the LeRobot adapter's tests in .venv-lerobot; fails if either fails.
+# Lint and format check (ruff, settings in pyproject.toml), the main suite in .venv, then the LeRobot adapter's
+# tests in .venv-lerobot; fails if any fails.
 test: $(VENV)/.installed $(LEROBOT_VENV)/.installed
 	status=0; \
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check . || status=1; \
 	$(PY) -m pytest -q --ignore=$(LEROBOT_TESTS) || status=1; \
 	$(LEROBOT_PY) -m pytest -q $(LEROBOT_TESTS) || status=1; \
 	exit $$status

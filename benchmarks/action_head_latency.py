@@ -37,13 +37,18 @@ from probeflow_eval.run.config import DEFAULT_SOLVERS  # noqa: E402
 from probeflow_eval.solvers import make_solver  # noqa: E402
 
 LEROBOT_MODELS = ("smolvla", "pi0", "pi05", "multi_task_dit")
-NOTES = {"smolvla": "real size", "pi0": "real expert, narrow VLM: prefix not representative",
-         "pi05": "real expert, narrow VLM: prefix not representative", "multi_task_dit": "real size"}
+NOTES = {
+    "smolvla": "real size",
+    "pi0": "real expert, narrow VLM: prefix not representative",
+    "pi05": "real expert, narrow VLM: prefix not representative",
+    "multi_task_dit": "real size",
+}
 
 
 def timer(device: torch.device) -> Callable[[Callable[[], object]], float]:
     """ms of one call: CUDA events (synchronised) on a GPU, wall clock on CPU."""
     if device.type == "cuda":
+
         def cuda_ms(fn: Callable[[], object]) -> float:
             start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
             torch.cuda.synchronize(device)
@@ -52,12 +57,14 @@ def timer(device: torch.device) -> Callable[[Callable[[], object]], float]:
             end.record()
             torch.cuda.synchronize(device)
             return start.elapsed_time(end)
+
         return cuda_ms
 
     def wall_ms(fn: Callable[[], object]) -> float:
         t0 = time.perf_counter()
         fn()
         return 1e3 * (time.perf_counter() - t0)
+
     return wall_ms
 
 
@@ -72,7 +79,7 @@ def measure(model, obs: dict, solvers: list[str], device: torch.device, repeats:
         for spec in solvers:
             solver = make_solver(spec)
             result = solver.solve(model.velocity, x0, cond)  # warm-up, and the NFE it takes
-            times = [ms(lambda: solver.solve(model.velocity, x0, cond)) for _ in range(repeats)]
+            times = [ms(lambda s=solver: s.solve(model.velocity, x0, cond)) for _ in range(repeats)]
             out[spec] = (statistics.median(times), float(result.nfe.double().mean()))
     return out
 
@@ -85,16 +92,20 @@ def lerobot_model(kind: str, root: Path, device: str):
     context = gemma_sizes("real") if kind in ("pi0", "pi05") else contextlib.nullcontext()
     with context:
         folder = build_checkpoint(kind, root / kind, family="robosuite", size="real")
-        policy = LeRobotSource().load(str(folder), solver="euler:n=10", device=device, n_action_steps=None,
-                                      suite="libero_object")
+        policy = LeRobotSource().load(
+            str(folder), solver="euler:n=10", device=device, n_action_steps=None, suite="libero_object"
+        )
     return policy
 
 
 def lerobot_obs(policy) -> dict:
     model = policy.model
     g = torch.Generator().manual_seed(0)
-    obs = {k: torch.randint(0, 256, v.shape, generator=g, dtype=torch.uint8) if v.dtype == torch.uint8 else v
-           for k, v in model.example_obs(1).items() if k != "instruction"}
+    obs = {
+        k: torch.randint(0, 256, v.shape, generator=g, dtype=torch.uint8) if v.dtype == torch.uint8 else v
+        for k, v in model.example_obs(1).items()
+        if k != "instruction"
+    }
     obs["state"] = torch.randn(obs["state"].shape, generator=g)
     if model.n_obs_steps > 1:  # the history FlowPolicy.act would stack: the same frame repeated
         obs = {k: torch.stack([v] * model.n_obs_steps, dim=1) for k, v in obs.items()}
@@ -105,8 +116,10 @@ def lerobot_obs(policy) -> dict:
 def rows(args: argparse.Namespace, device: torch.device) -> list[tuple[str, str, float, dict]]:
     out = []
     if importlib.util.find_spec("lerobot") is None:
-        print("lerobot is not installed here: LeRobot rows skipped (make lerobot; run with .venv-lerobot/bin/python)",
-              file=sys.stderr)
+        print(
+            "lerobot is not installed here: LeRobot rows skipped (make lerobot; run with .venv-lerobot/bin/python)",
+            file=sys.stderr,
+        )
     else:
         with tempfile.TemporaryDirectory() as tmp:
             for kind in [m for m in args.models if m in LEROBOT_MODELS]:
@@ -114,15 +127,27 @@ def rows(args: argparse.Namespace, device: torch.device) -> list[tuple[str, str,
                 policy = lerobot_model(kind, Path(tmp), str(device))
                 params = sum(p.numel() for p in policy.model.policy.parameters()) / 1e6
                 print(f"built {kind} ({params:.0f}M params) in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-                out.append((f"lerobot {kind}", f"random weights, {NOTES[kind]}", params,
-                            measure(policy.model, lerobot_obs(policy), args.solvers, device, args.repeats)))
+                out.append(
+                    (
+                        f"lerobot {kind}",
+                        f"random weights, {NOTES[kind]}",
+                        params,
+                        measure(policy.model, lerobot_obs(policy), args.solvers, device, args.repeats),
+                    )
+                )
                 del policy
     if "bundled" in args.models:
         for name in bundled_policies().names():
             model, _, _ = load_checkpoint(name, device)
             params = sum(p.numel() for p in model.parameters()) / 1e6
-            out.append((name, "bundled, trained", params, measure(model, model.example_obs(1), args.solvers, device,
-                                                                  args.repeats)))
+            out.append(
+                (
+                    name,
+                    "bundled, trained",
+                    params,
+                    measure(model, model.example_obs(1), args.solvers, device, args.repeats),
+                )
+            )
     return out
 
 
@@ -139,8 +164,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--models", default=",".join((*LEROBOT_MODELS, "bundled")),
-                        help=f"comma list of {', '.join(LEROBOT_MODELS)}, bundled")
+    parser.add_argument(
+        "--models",
+        default=",".join((*LEROBOT_MODELS, "bundled")),
+        help=f"comma list of {', '.join(LEROBOT_MODELS)}, bundled",
+    )
     parser.add_argument("--solvers", default=";".join(DEFAULT_SOLVERS), help="';'-separated solver specs")
     args = parser.parse_args()
     args.models = [m.strip() for m in args.models.split(",")]

@@ -24,8 +24,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=25)
     parser.add_argument("--seeds", default="0,1,2,3")
     args = parser.parse_args()
-    config = RunConfig.resolve(suite="metaworld_mt50", tasks=args.tasks, policy=args.policy, solvers=[args.solver],
-                               episodes=args.episodes, seeds=args.seeds)
+    config = RunConfig.resolve(
+        suite="metaworld_mt50",
+        tasks=args.tasks,
+        policy=args.policy,
+        solvers=[args.solver],
+        episodes=args.episodes,
+        seeds=args.seeds,
+    )
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for workers in (1, 2):
@@ -36,7 +42,10 @@ def main() -> None:
             records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
             rows[workers] = (wall, records)
     n = len(rows[1][1])
-    print(f"{n} episodes ({args.tasks}, {args.solver}, seeds {args.seeds} x {args.episodes}), whole command incl. start-up")
+    print(
+        f"{n} episodes ({args.tasks}, {args.solver}, seeds {args.seeds} x {args.episodes}), "
+        "whole command incl. start-up"
+    )
     print("| workers | wall s | episodes / min |")
     print("|---:|---:|---:|")
     for workers, (wall, _) in rows.items():
@@ -47,10 +56,13 @@ def main() -> None:
     env_s = sum(r["env_ms"] * r["env_steps"] for r in recs) / 1e3
     policy_s = sum(r["total_ms"] * r["chunks"] for r in recs if r["total_ms"] is not None) / 1e3
     other = episode_s - env_s - policy_s
-    print(f"1 worker, per episode: {1e3 * episode_s / n:.1f} ms wall = env {1e3 * env_s / n:.1f} + policy "
-          f"{1e3 * policy_s / n:.1f} + runner/other {1e3 * other / n:.1f} ms ({100 * other / episode_s:.1f}%)")
+    print(
+        f"1 worker, per episode: {1e3 * episode_s / n:.1f} ms wall = env {1e3 * env_s / n:.1f} + policy "
+        f"{1e3 * policy_s / n:.1f} + runner/other {1e3 * other / n:.1f} ms ({100 * other / episode_s:.1f}%)"
+    )
     same = sorted((r["task"], r["seed"], r["episode"], r["success"], r["env_steps"]) for r in rows[1][1]) == sorted(
-        (r["task"], r["seed"], r["episode"], r["success"], r["env_steps"]) for r in rows[2][1])
+        (r["task"], r["seed"], r["episode"], r["success"], r["env_steps"]) for r in rows[2][1]
+    )
     print(f"identical episodes with 1 and 2 workers: {same}")
 
 

@@ -12,8 +12,18 @@ import argparse
 import time
 from pathlib import Path
 
-SOLVERS = ["euler:n=1", "euler:n=2", "euler:n=3", "euler:n=5", "euler:n=10", "euler:n=20", "ab2:n=10",
-           "probeflow:epsilon=0.002", "probeflow", "probeflow:n_max=20"]
+SOLVERS = [
+    "euler:n=1",
+    "euler:n=2",
+    "euler:n=3",
+    "euler:n=5",
+    "euler:n=10",
+    "euler:n=20",
+    "ab2:n=10",
+    "probeflow:epsilon=0.002",
+    "probeflow",
+    "probeflow:n_max=20",
+]
 
 
 def main() -> None:

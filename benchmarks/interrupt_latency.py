@@ -4,7 +4,8 @@ Each case starts a real ``probeflow-eval run`` in its own process group (as a te
 has written some records, sends the signal and measures until the main process exits and until every process
 of the run (its group and its descendants, snapshot before the signal) is gone.
 
-    python benchmarks/interrupt_latency.py [--after 15] [--cases pool-sigint,pool-sigterm,serial-sigint,ray-sigint,pool-sigkill]
+    python benchmarks/interrupt_latency.py [--after 15]
+        [--cases pool-sigint,pool-sigterm,serial-sigint,ray-sigint,pool-sigkill]
 """
 
 from __future__ import annotations
@@ -39,8 +40,11 @@ def _stat(pid: int) -> tuple[str, int, int] | None:
 
 
 def run_processes(root: int) -> set[int]:
-    live = {int(p.name): st for p in Path("/proc").iterdir() if p.name.isdigit() and (st := _stat(int(p.name)))
-            and st[0] != "Z"}
+    live = {
+        int(p.name): st
+        for p in Path("/proc").iterdir()
+        if p.name.isdigit() and (st := _stat(int(p.name))) and st[0] != "Z"
+    }
     found = {pid for pid, st in live.items() if st[2] == root}
     frontier = {root}
     while frontier:
@@ -79,7 +83,10 @@ def main() -> None:
     parser.add_argument("--cases", default=",".join(CASES))
     args = parser.parse_args()
     print(f"`probeflow-eval run {' '.join(RUN)}` plus the case's flags; signal {args.after:.0f} s in")
-    print("| case | exit code | signal -> main exits (s) | signal -> every process gone (s) | processes left | records kept |")
+    print(
+        "| case | exit code | signal -> main exits (s) | signal -> every process gone (s) | processes left "
+        "| records kept |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.cases.split(","):

@@ -52,7 +52,9 @@ def main() -> None:
     args = parser.parse_args()
     suite = get_suite(args.suite)
     start = time.perf_counter()
-    rows = {task: measure(args.suite, task, args.style, args.scenes, args.max_steps) for task in suite.resolve(args.tasks)}
+    rows = {
+        task: measure(args.suite, task, args.style, args.scenes, args.max_steps) for task in suite.resolve(args.tasks)
+    }
     print(f"| task | {' | '.join(f'mode {m}' for m in range(len(next(iter(rows.values()))[0])))} | mean of the modes |")
     print("|---|" + "---:|" * (len(next(iter(rows.values()))[0]) + 1))
     for task, (alone, mean) in rows.items():
@@ -62,11 +64,16 @@ def main() -> None:
         inside = [rows[t] for t in members if t in rows]
         if inside:
             alone = np.mean([a for a, _ in inside], axis=0)
-            print(f"| **{name}** ({len(inside)} tasks) | " + " | ".join(f"{100 * a:.1f}" for a in alone)
-                  + f" | {100 * np.mean([m for _, m in inside]):.1f} |")
-    print(f"\n{len(rows)} tasks x {args.scenes} scenes in {time.perf_counter() - start:.0f} s; "
-          f"`python benchmarks/mode_average.py --suite {args.suite} --tasks {args.tasks} --style {args.style} "
-          f"--scenes {args.scenes} --max-steps {args.max_steps}`")
+            print(
+                f"| **{name}** ({len(inside)} tasks) | "
+                + " | ".join(f"{100 * a:.1f}" for a in alone)
+                + f" | {100 * np.mean([m for _, m in inside]):.1f} |"
+            )
+    print(
+        f"\n{len(rows)} tasks x {args.scenes} scenes in {time.perf_counter() - start:.0f} s; "
+        f"`python benchmarks/mode_average.py --suite {args.suite} --tasks {args.tasks} --style {args.style} "
+        f"--scenes {args.scenes} --max-steps {args.max_steps}`"
+    )
 
 
 if __name__ == "__main__":

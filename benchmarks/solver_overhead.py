@@ -103,7 +103,10 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     net = MLPVelocity().eval()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread, velocity net {sum(p.numel() for p in net.parameters()) / 1e6:.2f}M params")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread, "
+        f"velocity net {sum(p.numel() for p in net.parameters()) / 1e6:.2f}M params"
+    )
 
     with torch.inference_mode():
         part_a(net, args.repeats)
@@ -129,10 +132,22 @@ def part_a(net, repeats: int) -> None:
     x0, cond = torch.randn(1, HORIZON, ACTION_DIM), torch.randn(1, COND_DIM)
     t = torch.zeros(1)
     free = FreeVelocity(tuple(x0.shape))
-    specs = ["euler:n=1", "euler:n=10", "euler:n=50", "heun:n=5", "midpoint:n=5", "rk4:n=3", "ab2:n=10", "rk45",
-             "probeflow:epsilon=1000", "probeflow:epsilon=1e-9", "probeflow"]
+    specs = [
+        "euler:n=1",
+        "euler:n=10",
+        "euler:n=50",
+        "heun:n=5",
+        "midpoint:n=5",
+        "rk4:n=3",
+        "ab2:n=10",
+        "rk45",
+        "probeflow:epsilon=1000",
+        "probeflow:epsilon=1e-9",
+        "probeflow",
+    ]
     solvers = {spec: make_solver(spec) for spec in specs}
     nfe = {spec: int(s.solve(net, x0, cond).nfe[0]) for spec, s in solvers.items()}
+
     def hand_euler10():  # the floor: the Euler loop a policy writes by hand, no checks, no bookkeeping
         x = x0
         for k in range(10):
@@ -145,18 +160,30 @@ def part_a(net, repeats: int) -> None:
     free_nfe = {spec: int(s.solve(free, x0, cond).nfe[0]) for spec, s in solvers.items()}
     books = best_times({spec: (lambda s=s: s.solve(free, x0, cond)) for spec, s in solvers.items()}, repeats, reps=200)
     fwd = times["forward"]
-    print(f"\n(a) B=1: one bare forward = {fwd * 1e3:.3f} ms. 'direct' divides the measured solve by NFE forwards "
-          "(noise on this machine: about +-5%); 'bookkeeping' is the solve with a free velocity, per evaluation, "
-          "and 'ratio from bookkeeping' = 1 + bookkeeping per evaluation / forward.")
-    print("| solver | NFE | solve ms | NFE x forward ms | direct ratio | bookkeeping us (free NFE) | ratio from bookkeeping |")
+    print(
+        f"\n(a) B=1: one bare forward = {fwd * 1e3:.3f} ms. 'direct' divides the measured solve by NFE forwards "
+        "(noise on this machine: about +-5%); 'bookkeeping' is the solve with a free velocity, per evaluation, "
+        "and 'ratio from bookkeeping' = 1 + bookkeeping per evaluation / forward."
+    )
+    print(
+        "| solver | NFE | solve ms | NFE x forward ms | direct ratio | bookkeeping us (free NFE) "
+        "| ratio from bookkeeping |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|")
-    print(f"| hand-written Euler loop, n=10 (the floor) | 10 | {times['hand_euler10'] * 1e3:.3f} | {10 * fwd * 1e3:.3f} "
-          f"| {times['hand_euler10'] / (10 * fwd):.3f} | - | - |")
+    print(
+        f"| hand-written Euler loop, n=10 (the floor) | 10 | {times['hand_euler10'] * 1e3:.3f} | {10 * fwd * 1e3:.3f} "
+        f"| {times['hand_euler10'] / (10 * fwd):.3f} | - | - |"
+    )
     for spec in specs:
-        note = {"probeflow:epsilon=1000": " (N=n_min branch)", "probeflow:epsilon=1e-9": " (N=n_max branch)"}.get(spec, "")
+        note = {"probeflow:epsilon=1000": " (N=n_min branch)", "probeflow:epsilon=1e-9": " (N=n_max branch)"}.get(
+            spec, ""
+        )
         per_eval = books[spec] / free_nfe[spec]
-        print(f"| {spec}{note} | {nfe[spec]} | {times[spec] * 1e3:.3f} | {nfe[spec] * fwd * 1e3:.3f} "
-              f"| {times[spec] / (nfe[spec] * fwd):.3f} | {books[spec] * 1e6:.1f} ({free_nfe[spec]}) | {1 + per_eval / fwd:.3f} |")
+        print(
+            f"| {spec}{note} | {nfe[spec]} | {times[spec] * 1e3:.3f} | {nfe[spec] * fwd * 1e3:.3f} "
+            f"| {times[spec] / (nfe[spec] * fwd):.3f} | {books[spec] * 1e6:.1f} ({free_nfe[spec]}) "
+            f"| {1 + per_eval / fwd:.3f} |"
+        )
 
 
 def part_b(net, repeats: int) -> None:
@@ -183,8 +210,11 @@ def part_b(net, repeats: int) -> None:
     calls = int(n.max()) + 1
     budget = calls * times["forward B=32"]
     torch.testing.assert_close(loop_whole_batch(solver, net, x0, cond), out.x1, rtol=1e-4, atol=1e-5)
-    print(f"\n(b) ProbeFlow B=32, epsilon={epsilon:.3g}: N histogram {hist}, mean N {n.float().mean():.2f}, "
-          f"NFE {int(out.nfe.sum())} rows in {out.calls} calls; one bare forward B=32 = {times['forward B=32'] * 1e3:.3f} ms")
+    print(
+        f"\n(b) ProbeFlow B=32, epsilon={epsilon:.3g}: N histogram {hist}, mean N {n.float().mean():.2f}, "
+        f"NFE {int(out.nfe.sum())} rows in {out.calls} calls; "
+        f"one bare forward B=32 = {times['forward B=32'] * 1e3:.3f} ms"
+    )
     print("| way | ms | / ((max N + 1) x forward B=32) |")
     print("|---|---:|---:|")
     for name in list(cases)[1:]:

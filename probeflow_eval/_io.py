@@ -36,8 +36,10 @@ def refuse_link(path: str | Path) -> Path:
     """``path``, or OutputError when it is a symbolic link (probeflow-eval never writes through one)."""
     path = Path(path)
     if path.is_symlink():
-        raise OutputError(f"{path} is a symbolic link (to {os.readlink(path)}); probeflow-eval never writes "
-                          "through links: remove it or pick another path")
+        raise OutputError(
+            f"{path} is a symbolic link (to {os.readlink(path)}); probeflow-eval never writes "
+            "through links: remove it or pick another path"
+        )
     return path
 
 
@@ -128,8 +130,9 @@ def make_dir(path: str | Path) -> Path:
     return path
 
 
-def check_outputs(outputs: Iterable[str | Path], *, inputs: Iterable[str | Path] = (), overwrite: bool = False,
-                  flag: str = "--out") -> None:
+def check_outputs(
+    outputs: Iterable[str | Path], *, inputs: Iterable[str | Path] = (), overwrite: bool = False, flag: str = "--out"
+) -> None:
     """Refuse, before any work, outputs that are links, inputs of the same command, or (without ``overwrite``)
     already there; and outputs whose directory cannot be written."""
     inputs = [Path(p) for p in inputs]
@@ -145,8 +148,9 @@ def check_outputs(outputs: Iterable[str | Path], *, inputs: Iterable[str | Path]
         _check_writable(out.parent, flag)
 
 
-def check_output_dir(path: str | Path, *, overwrite: bool = False, marker: str | None = None,
-                     flag: str = "--out") -> None:
+def check_output_dir(
+    path: str | Path, *, overwrite: bool = False, marker: str | None = None, flag: str = "--out"
+) -> None:
     """Refuse an output directory that is a file, unwritable, or (without ``overwrite``) already holds ``marker``
     (the file that says the directory is complete, e.g. a checkpoint's ``config.json``)."""
     path = Path(path)

@@ -66,8 +66,9 @@ def is_outcome(record: EpisodeRecord) -> bool:
     return getattr(record, "error", None) is None
 
 
-def summarize(records: Iterable[EpisodeRecord], labels: Mapping[str, str] | None = None,
-              order: Sequence[str] = ()) -> list[SolverSummary]:
+def summarize(
+    records: Iterable[EpisodeRecord], labels: Mapping[str, str] | None = None, order: Sequence[str] = ()
+) -> list[SolverSummary]:
     """One summary per solver, in ``order`` (canonical specs) first, then in order of first appearance."""
     by_solver: dict[str, list[EpisodeRecord]] = defaultdict(list)
     errors: Counter[str] = Counter()
@@ -94,16 +95,28 @@ def _summary(solver: str, label: str, recs: list[EpisodeRecord], errors: int = 0
     sims = sorted(_finite(x for r in recs for x in r.chunk_similarity))
     steps = [n for r in recs for n in r.chunk_steps]
     return SolverSummary(
-        solver=solver, label=label, episodes=len(recs), errors=errors,
-        success_mean=float(np.mean(rates)), success_std=float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
-        success_ci95=wilson(sum(r.success for r in recs), len(recs)), seeds=len(by_seed),
+        solver=solver,
+        label=label,
+        episodes=len(recs),
+        errors=errors,
+        success_mean=float(np.mean(rates)),
+        success_std=float(np.std(rates, ddof=1)) if len(rates) > 1 else 0.0,
+        success_ci95=wilson(sum(r.success for r in recs), len(recs)),
+        seeds=len(by_seed),
         chunks=sum(r.chunks for r in recs),
-        steps=_weighted(recs, "steps"), nfe=_weighted(recs, "nfe"), calls=_weighted(recs, "calls"),
-        encoder_ms=_weighted(recs, "encoder_ms"), solver_ms=_weighted(recs, "solver_ms"),
+        steps=_weighted(recs, "steps"),
+        nfe=_weighted(recs, "nfe"),
+        calls=_weighted(recs, "calls"),
+        encoder_ms=_weighted(recs, "encoder_ms"),
+        solver_ms=_weighted(recs, "solver_ms"),
         total_ms=_weighted(recs, "total_ms"),
-        solver_ms_p50=_pct(solver_ms, 50), solver_ms_p95=_pct(solver_ms, 95),
-        total_ms_p50=_pct(total_ms, 50), total_ms_p95=_pct(total_ms, 95),
-        similarity_p5=_quantile(sims, 0.05), similarity_p50=_quantile(sims, 0.5), similarity_p95=_quantile(sims, 0.95),
+        solver_ms_p50=_pct(solver_ms, 50),
+        solver_ms_p95=_pct(solver_ms, 95),
+        total_ms_p50=_pct(total_ms, 50),
+        total_ms_p95=_pct(total_ms, 95),
+        similarity_p5=_quantile(sims, 0.05),
+        similarity_p50=_quantile(sims, 0.5),
+        similarity_p95=_quantile(sims, 0.95),
         probed_chunks=len(sims),
         step_share={n: c / len(steps) for n, c in sorted(Counter(steps).items())} if steps else {},
         per_task={t: float(np.mean(v)) for t, v in sorted(by_task.items())},
@@ -143,8 +156,9 @@ class GroupSummary:
     group_mean: tuple[float, float]
 
 
-def group_summaries(records: Iterable[EpisodeRecord], summaries: list[SolverSummary],
-                    partition: Mapping[str, Sequence[str]]) -> list[GroupSummary]:
+def group_summaries(
+    records: Iterable[EpisodeRecord], summaries: list[SolverSummary], partition: Mapping[str, Sequence[str]]
+) -> list[GroupSummary]:
     """Per method (in ``summaries``' order), success by the groups of ``partition`` that hold a task of the
     records; tasks outside every group are left out of the group columns and the group mean."""
     group_of = {t: g for g, members in partition.items() for t in members}
@@ -157,7 +171,9 @@ def group_summaries(records: Iterable[EpisodeRecord], summaries: list[SolverSumm
         names = [g for g in partition if any(g == key[1] for key in by_cell)]
         seeds = sorted({seed for seed, _ in by_cell})
         weighted = [float(np.mean([x for (sd, _), v in by_cell.items() if sd == seed for x in v])) for seed in seeds]
-        means = [float(np.mean([np.mean(by_cell[(seed, g)]) for g in names if by_cell.get((seed, g))])) for seed in seeds]
+        means = [
+            float(np.mean([np.mean(by_cell[(seed, g)]) for g in names if by_cell.get((seed, g))])) for seed in seeds
+        ]
         pooled = {g: float(np.mean([x for (_, gg), v in by_cell.items() if gg == g for x in v])) for g in names}
         out.append(GroupSummary(s.label, pooled, _mean_std(weighted), _mean_std(means)))
     return out
@@ -228,7 +244,9 @@ class Baseline:
     """One solver against the fixed Euler step counts of the same run."""
 
     summary: SolverSummary
-    cheapest_euler: SolverSummary | None  #: fewest-step Euler whose success reaches this solver's interval (>= its low end)
+    cheapest_euler: (
+        SolverSummary | None
+    )  #: fewest-step Euler whose success reaches this solver's interval (>= its low end)
     euler_at_nfe: SolverSummary | None  #: the most-step Euler with NFE <= this solver's NFE
     versus: Paired | None  #: this solver against ``euler_at_nfe``, episode by episode
     dominated: bool  #: another solver has no more NFE and no less success, one of them strictly
@@ -241,10 +259,20 @@ def baselines(summaries: list[SolverSummary], records: list[EpisodeRecord]) -> l
         reaching = [e for e in eulers if e.success_mean >= s.success_ci95[0]]
         cheaper = [e for e in eulers if e.nfe <= s.nfe + 1e-9 and e.solver != s.solver]
         at_nfe = cheaper[-1] if cheaper else None
-        dominated = any(o.nfe <= s.nfe and o.success_mean >= s.success_mean
-                        and (o.nfe < s.nfe or o.success_mean > s.success_mean) for o in summaries if o is not s)
-        out.append(Baseline(s, reaching[0] if reaching else None, at_nfe,
-                            paired(records, s.solver, at_nfe.solver) if at_nfe else None, dominated))
+        dominated = any(
+            o.nfe <= s.nfe and o.success_mean >= s.success_mean and (o.nfe < s.nfe or o.success_mean > s.success_mean)
+            for o in summaries
+            if o is not s
+        )
+        out.append(
+            Baseline(
+                s,
+                reaching[0] if reaching else None,
+                at_nfe,
+                paired(records, s.solver, at_nfe.solver) if at_nfe else None,
+                dominated,
+            )
+        )
     return out
 
 
@@ -268,8 +296,9 @@ def verdict(summaries: list[SolverSummary], records: list[EpisodeRecord]) -> Ver
     ref = reference_solver(summaries)
     if ref is None:
         return Verdict(None, None, None, None)
-    reaching = sorted((s for s in summaries if s.success_mean >= ref.success_ci95[0]),
-                      key=lambda s: (s.nfe, -s.success_mean))
+    reaching = sorted(
+        (s for s in summaries if s.success_mean >= ref.success_ci95[0]), key=lambda s: (s.nfe, -s.success_mean)
+    )
     fixed = [s for s in reaching if euler_steps(s.solver) is not None][0]  # the reference reaches its own interval
     adaptive = next((s for s in reaching if euler_steps(s.solver) is None), None)
     cheaper = adaptive is not None and adaptive.nfe < fixed.nfe
@@ -314,13 +343,18 @@ class OfflineComparison:
     rho_p95: float
 
 
-def offline_vs_closed_loop(summaries: list[SolverSummary],
-                           offline: Mapping[str, Mapping[str, float]]) -> OfflineComparison:
-    rows = [OfflineRow(s, offline[s.solver]["error_mean"], offline[s.solver]["error_p95"])
-            for s in summaries if s.solver in offline]
+def offline_vs_closed_loop(
+    summaries: list[SolverSummary], offline: Mapping[str, Mapping[str, float]]
+) -> OfflineComparison:
+    rows = [
+        OfflineRow(s, offline[s.solver]["error_mean"], offline[s.solver]["error_p95"])
+        for s in summaries
+        if s.solver in offline
+    ]
     success = [r.summary.success_mean for r in rows]
-    return OfflineComparison(rows, spearman([r.error_mean for r in rows], success),
-                             spearman([r.error_p95 for r in rows], success))
+    return OfflineComparison(
+        rows, spearman([r.error_mean for r in rows], success), spearman([r.error_p95 for r in rows], success)
+    )
 
 
 # ------------------------------------------------------------------ what a report shows, computed once
@@ -335,13 +369,21 @@ class Analysis:
     offline: OfflineComparison | None  #: None without a fidelity file
 
 
-def analyze(records: list[EpisodeRecord], labels: Mapping[str, str], partition: Mapping[str, Sequence[str]],
-            offline: Mapping[str, Mapping[str, float]] | None = None) -> Analysis:
+def analyze(
+    records: list[EpisodeRecord],
+    labels: Mapping[str, str],
+    partition: Mapping[str, Sequence[str]],
+    offline: Mapping[str, Mapping[str, float]] | None = None,
+) -> Analysis:
     """The statistics of ``records``, methods in ``labels``' order; ``offline`` rows by spec, from a fidelity file."""
     summaries = summarize(records, labels=labels, order=list(labels))
-    return Analysis(summaries, group_summaries(records, summaries, partition), baselines(summaries, records),
-                    verdict(summaries, records),
-                    offline_vs_closed_loop(summaries, offline) if offline is not None else None)
+    return Analysis(
+        summaries,
+        group_summaries(records, summaries, partition),
+        baselines(summaries, records),
+        verdict(summaries, records),
+        offline_vs_closed_loop(summaries, offline) if offline is not None else None,
+    )
 
 
 # ------------------------------------------------------------------ the experts of demonstration datasets
@@ -376,8 +418,10 @@ def expert_success(tasks: Mapping[str, TaskDemos], partition: Mapping[str, Seque
     """Expert success of a dataset's ``tasks`` (task -> demos, in the dataset's order), grouped by ``partition``."""
     rows = []
     for task, demos in tasks.items():
-        modes = {int(m): (int(demos.success[demos.mode == m].sum()), int((demos.mode == m).sum()))
-                 for m in sorted(set(demos.mode.tolist()))}
+        modes = {
+            int(m): (int(demos.success[demos.mode == m].sum()), int((demos.mode == m).sum()))
+            for m in sorted(set(demos.mode.tolist()))
+        }
         scenes = len(set(demos.seed.tolist()))
         rows.append(ExpertTask(task, int(demos.success.sum()), len(demos.success), scenes, modes))
     by_task = {r.task: r for r in rows}

@@ -23,8 +23,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from probeflow_eval.fidelity import (BATCH, DEFAULT_REFERENCE, ORACLE_MAX_STEPS, RecordedRun, Replay, euler_errors,
-                                    oracle, rms_error, unique_seeds)
+from probeflow_eval.fidelity import (
+    BATCH,
+    DEFAULT_REFERENCE,
+    ORACLE_MAX_STEPS,
+    RecordedRun,
+    Replay,
+    euler_errors,
+    oracle,
+    rms_error,
+    unique_seeds,
+)
 from probeflow_eval.registry import Registry
 from probeflow_eval.solvers import make_solver
 
@@ -98,8 +107,14 @@ def _similarities(replay: Replay) -> np.ndarray:
     return torch.cat(out).double().numpy()
 
 
-def fit_table(similarity: np.ndarray, euler: np.ndarray, tolerance: float, bands: int = 10, coverage: float = 0.95,
-              n_max: int = 20) -> str:
+def fit_table(
+    similarity: np.ndarray,
+    euler: np.ndarray,
+    tolerance: float,
+    bands: int = 10,
+    coverage: float = 0.95,
+    n_max: int = 20,
+) -> str:
     """A ``probe_table`` spec: S-quantile bands, each the fewest Euler steps (>= 2) meeting ``tolerance`` for
     ``coverage`` of its chunks (n_max where none does), made non-increasing in S."""
     edges = np.unique(np.quantile(similarity, np.linspace(0, 1, bands + 1)[1:-1]))
@@ -113,11 +128,17 @@ def fit_table(similarity: np.ndarray, euler: np.ndarray, tolerance: float, bands
     keep = [i for i in range(len(edges)) if steps[i] != steps[i + 1]]  # drop thresholds between equal bands
     if not keep:
         return f"probe_table:s=1.0,n={steps[0]}/{steps[0]}"
-    return ("probe_table:s=" + "/".join(f"{edges[i]:.6g}" for i in keep)
-            + ",n=" + "/".join(str(steps[i]) for i in [*keep, len(steps) - 1]))
+    return (
+        "probe_table:s="
+        + "/".join(f"{edges[i]:.6g}" for i in keep)
+        + ",n="
+        + "/".join(str(steps[i]) for i in [*keep, len(steps) - 1])
+    )
 
 
-def pick(measured: list[Measured], statistic: str, tolerance: float | None, nfe_budget: float | None) -> Measured | None:
+def pick(
+    measured: list[Measured], statistic: str, tolerance: float | None, nfe_budget: float | None
+) -> Measured | None:
     if tolerance is not None:
         ok = [m for m in measured if m.stat(statistic) <= tolerance]
         return min(ok, key=lambda m: (m.nfe, m.stat(statistic))) if ok else None
@@ -141,10 +162,19 @@ class Calibration:
     oracle_test_nfe: float | None  #: with --tolerance: the per-chunk oracle's mean NFE on the test seeds
 
 
-def calibrate(run: Path, family: str, *, tolerance: float | None = None, nfe_budget: float | None = None,
-              statistic: str = "mean", base: str = "", fit_seeds: Sequence[int] | None = None,
-              test_seeds: Sequence[int] | None = None, reference: str = DEFAULT_REFERENCE,
-              source_solver: str | None = None) -> Calibration:
+def calibrate(
+    run: Path,
+    family: str,
+    *,
+    tolerance: float | None = None,
+    nfe_budget: float | None = None,
+    statistic: str = "mean",
+    base: str = "",
+    fit_seeds: Sequence[int] | None = None,
+    test_seeds: Sequence[int] | None = None,
+    reference: str = DEFAULT_REFERENCE,
+    source_solver: str | None = None,
+) -> Calibration:
     from probeflow_eval.policies import set_single_thread
 
     proposer = check_request(family, tolerance, nfe_budget, statistic, base, fit_seeds, test_seeds, reference)
@@ -158,18 +188,37 @@ def calibrate(run: Path, family: str, *, tolerance: float | None = None, nfe_bud
     rule = f"{statistic} error <= {tolerance:g}" if tolerance is not None else f"mean NFE <= {nfe_budget:g}"
     if chosen is None:
         best = min(measured, key=lambda m: m.stat(statistic))
-        raise ValueError(f"no {family} setting meets {rule} on the fit seeds (best {statistic} error "
-                         f"{best.stat(statistic):.4g} at {best.nfe:.1f} NFE: {best.spec})")
+        raise ValueError(
+            f"no {family} setting meets {rule} on the fit seeds (best {statistic} error "
+            f"{best.stat(statistic):.4g} at {best.nfe:.1f} NFE: {best.spec})"
+        )
     euler = pick([fit.measure(spec) for spec in _euler(fit, "")], statistic, tolerance, nfe_budget)
     return Calibration(
-        family, rule, statistic, list(fit_seeds), list(test_seeds), len(fit.replay.chunks), len(test.replay.chunks),
-        chosen, test.measure(chosen.spec), euler, test.measure(euler.spec) if euler else None,
+        family,
+        rule,
+        statistic,
+        list(fit_seeds),
+        list(test_seeds),
+        len(fit.replay.chunks),
+        len(test.replay.chunks),
+        chosen,
+        test.measure(chosen.spec),
+        euler,
+        test.measure(euler.spec) if euler else None,
         oracle(test.euler, tolerance).nfe if tolerance is not None and statistic == "mean" else None,
     )
 
 
-def check_request(family: str, tolerance: float | None, nfe_budget: float | None, statistic: str, base: str,
-                  fit_seeds: Sequence[int] | None, test_seeds: Sequence[int] | None, reference: str) -> Family:
+def check_request(
+    family: str,
+    tolerance: float | None,
+    nfe_budget: float | None,
+    statistic: str,
+    base: str,
+    fit_seeds: Sequence[int] | None,
+    test_seeds: Sequence[int] | None,
+    reference: str,
+) -> Family:
     """Everything about a calibration that can be checked without the run, before anything is loaded (a bad
     flag found after the replay would cost minutes on a large run). Returns the family's proposer."""
     if (tolerance is None) == (nfe_budget is None):
@@ -206,8 +255,9 @@ def _check_base(family: str, base: str) -> None:
         make_solver(spec)
 
 
-def _fit_and_test(recorded: RecordedRun, fit_seeds: Sequence[int] | None, test_seeds: Sequence[int] | None,
-           source_solver: str | None) -> tuple[list[int], list[int]]:
+def _fit_and_test(
+    recorded: RecordedRun, fit_seeds: Sequence[int] | None, test_seeds: Sequence[int] | None, source_solver: str | None
+) -> tuple[list[int], list[int]]:
     """The fit and test seeds (defaults: all but the last, the last), checked against the seeds with chunks."""
     seeds = recorded.seeds(source_solver)
     fit = list(fit_seeds) if fit_seeds else seeds[:-1] if len(seeds) > 1 else seeds
@@ -225,14 +275,21 @@ def markdown(c: Calibration) -> str:
         f"Calibrated `{c.family}` for {c.rule}: fit on seeds {c.fit_seeds} ({c.fit_chunks} chunks), tested on "
         f"seeds {c.test_seeds} ({c.test_chunks} chunks).",
         "",
-        "| seeds | setting | NFE | error mean | error p95 | fixed Euler by the same rule | NFE | error mean | error p95 |",
+        "| seeds | setting | NFE | error mean | error p95 | fixed Euler by the same rule "
+        "| NFE | error mean | error p95 |",
         "|---|---|---:|---:|---:|---|---:|---:|---:|",
     ]
     for name, m, e in rows:
         euler = f"`{e.spec}` | {e.nfe:.2f} | {e.error_mean:.4g} | {e.error_p95:.4g}" if e else "none meets it | | |"
         lines.append(f"| {name} | `{m.spec}` | {m.nfe:.2f} | {m.error_mean:.4g} | {m.error_p95:.4g} | {euler} |")
     if c.oracle_test_nfe is not None:
-        lines += ["", f"Per-chunk oracle on the test seeds (every chunk within the tolerance): {c.oracle_test_nfe:.2f} NFE."]
+        lines += [
+            "",
+            f"Per-chunk oracle on the test seeds (every chunk within the tolerance): {c.oracle_test_nfe:.2f} NFE.",
+        ]
     if c.euler_test is not None and not math.isnan(c.euler_test.nfe):
-        lines += ["", f"NFE ratio fixed Euler / calibrated on the test seeds: {c.euler_test.nfe / c.chosen_test.nfe:.2f}x."]
+        lines += [
+            "",
+            f"NFE ratio fixed Euler / calibrated on the test seeds: {c.euler_test.nfe / c.chosen_test.nfe:.2f}x.",
+        ]
     return "\n".join(lines)

@@ -25,8 +25,16 @@ app = typer.Typer(
 #: Exit codes, the same for every command (README "Exit codes").
 EXIT_OK, EXIT_FAULT, EXIT_REFUSED = 0, 1, 2
 #: OSErrors that mean the user named a path that cannot be used (refused), not a machine fault mid-work.
-_BAD_PATH = {errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EACCES, errno.EPERM, errno.ELOOP, errno.EROFS,
-             errno.ENAMETOOLONG}
+_BAD_PATH = {
+    errno.ENOENT,
+    errno.ENOTDIR,
+    errno.EISDIR,
+    errno.EACCES,
+    errno.EPERM,
+    errno.ELOOP,
+    errno.EROFS,
+    errno.ENAMETOOLONG,
+}
 
 
 def _one_line(err: BaseException) -> str:
@@ -81,7 +89,8 @@ def solvers_command() -> None:
     table.add_column("options (default)")
     for name, cls in SOLVERS.items():
         opts = "\n".join(
-            escape(f"{o.name}: {o.type_name} = {o.default_text}") + f"  [dim]{escape(o.doc)}[/dim]" for o in cls.options()
+            escape(f"{o.name}: {o.type_name} = {o.default_text}") + f"  [dim]{escape(o.doc)}[/dim]"
+            for o in cls.options()
         )
         table.add_row(name, cls.summary(), opts)
     Console().print(table)
@@ -104,9 +113,13 @@ def train_command(
     data: Path = typer.Option(..., "--data", help="demonstration dataset directory (from `probeflow-eval collect`)"),
     out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
     tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks to train on (default: all)"),
-    state_keys: str | None = typer.Option(None, "--state-keys", help="comma-separated regexes over the state's slice "
-                                          "names (meta.json state_layout) to train on, e.g. 'robot0_eef_pos,robot0_gripper_qpos,.*_pos' "
-                                          "(default: the whole state)"),
+    state_keys: str | None = typer.Option(
+        None,
+        "--state-keys",
+        help="comma-separated regexes over the state's slice "
+        "names (meta.json state_layout) to train on, e.g. 'robot0_eef_pos,robot0_gripper_qpos,.*_pos' "
+        "(default: the whole state)",
+    ),
     steps: int | None = _train_option("steps", "optimiser iterations"),
     seed: int | None = _train_option("seed", "seed for weights, batches and noise"),
     horizon: int | None = _train_option("horizon", "action chunk length H"),
@@ -126,7 +139,7 @@ def train_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar with the loss"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out"),
 ) -> None:
-    """Train a flow-matching policy on demonstrations and save a checkpoint. Unset options take TrainConfig's defaults."""
+    """Train a flow-matching policy on demonstrations and save a checkpoint (unset options: TrainConfig's defaults)."""
     if threads < 1:
         raise ValueError(f"--threads must be >= 1, got {threads}")
     import torch
@@ -138,10 +151,25 @@ def train_command(
     else:
         torch.set_num_threads(threads)
     config = TrainConfig.resolve(
-        tasks=tasks, state_keys=state_keys, steps=steps, seed=seed, horizon=horizon, n_action_steps=n_action_steps,
-        arch=arch, width=width, blocks=blocks, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
-        warmup_steps=warmup_steps, grad_clip=grad_clip, t_sampling=t_sampling, use_task_id=use_task_id, device=device,
-        progress=progress)
+        tasks=tasks,
+        state_keys=state_keys,
+        steps=steps,
+        seed=seed,
+        horizon=horizon,
+        n_action_steps=n_action_steps,
+        arch=arch,
+        width=width,
+        blocks=blocks,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        warmup_steps=warmup_steps,
+        grad_clip=grad_clip,
+        t_sampling=t_sampling,
+        use_task_id=use_task_id,
+        device=device,
+        progress=progress,
+    )
     path = train_policy(data, out, config, overwrite=overwrite)
     import json
 
@@ -166,26 +194,48 @@ def collect_command(
     suite: str | None = _collect_option("suite", "--suite", "env suite"),
     tasks: str = typer.Option(..., "--tasks", help="comma-separated tasks or groups, or 'all'"),
     episodes: int | None = _collect_option("episodes", "--episodes", "demonstrations per task"),
-    style: str | None = _collect_option("style", "--style", "expert style: scripted (one mode), or multimodal: "
-                                        "wall_detour (MetaWorld's walls), bowl_rim (libero_spatial), via_point"),
-    seed: int | None = _collect_option("seed", "--seed", "collection seed (demo scenes never overlap evaluation "
-                                       "scenes)"),
+    style: str | None = _collect_option(
+        "style",
+        "--style",
+        "expert style: scripted (one mode), or multimodal: "
+        "wall_detour (MetaWorld's walls), bowl_rim (libero_spatial), via_point",
+    ),
+    seed: int | None = _collect_option(
+        "seed", "--seed", "collection seed (demo scenes never overlap evaluation scenes)"
+    ),
     max_steps: int | None = _collect_option("max_episode_steps", "--max-steps", "step limit per demonstration"),
-    first_scene: int | None = _collect_option("first_scene", "--first-scene", "scene of the first demo; LIBERO: 10 "
-                                              "holds out the init states 0-9 that evaluation episodes 0-9 use"),
-    workers: int = typer.Option(1, "--workers", help="tasks collected in parallel processes (the data do not depend on it)"),
-    out: Path = typer.Option(..., "--out", help="dataset directory to write; rerunning the command on an unfinished "
-                             "one (no meta.json) keeps its finished tasks"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace a dataset already at --out, or start an "
-                                   "unfinished one over"),
+    first_scene: int | None = _collect_option(
+        "first_scene",
+        "--first-scene",
+        "scene of the first demo; LIBERO: 10 holds out the init states 0-9 that evaluation episodes 0-9 use",
+    ),
+    workers: int = typer.Option(
+        1, "--workers", help="tasks collected in parallel processes (the data do not depend on it)"
+    ),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        help="dataset directory to write; rerunning the command on an unfinished "
+        "one (no meta.json) keeps its finished tasks",
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace a dataset already at --out, or start an unfinished one over"
+    ),
 ) -> None:
     """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json).
 
     Ctrl-C or SIGTERM stops it within seconds (exit 130 / 143), keeping the tasks already written."""
     from probeflow_eval.collect import CollectConfig, CollectInterrupted, collect
 
-    config = CollectConfig.resolve(tasks, suite=suite, episodes=episodes, style=style, seed=seed,
-                                   max_episode_steps=max_steps, first_scene=first_scene)
+    config = CollectConfig.resolve(
+        tasks,
+        suite=suite,
+        episodes=episodes,
+        style=style,
+        seed=seed,
+        max_episode_steps=max_steps,
+        first_scene=first_scene,
+    )
     try:
         rates = collect(config, out, command=config.command(out, tasks), workers=workers, overwrite=overwrite)
     except CollectInterrupted as stop:
@@ -204,8 +254,12 @@ def report_markdown_command(
     runs: list[Path] = typer.Argument(..., help="run directories written by `probeflow-eval run`"),
     out: Path = typer.Option(Path("report.md"), "--out", help="markdown file; PNG plots are written beside it"),
     title: str | None = typer.Option(None, "--title", help="the report's heading  \\[default: probeflow-eval report]"),
-    fidelity: Path | None = typer.Option(None, "--fidelity", help="JSON from `probeflow-eval fidelity --out`: adds "
-                                         "offline chunk error next to closed-loop success, with the rank correlation"),
+    fidelity: Path | None = typer.Option(
+        None,
+        "--fidelity",
+        help="JSON from `probeflow-eval fidelity --out`: adds "
+        "offline chunk error next to closed-loop success, with the rank correlation",
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a report (and its PNGs) already at --out"),
 ) -> None:
     """Paper-style tables (and plots, with the `plots` extra) from stored results only."""
@@ -219,7 +273,9 @@ def report_markdown_command(
 @report_app.command("experts")
 @boundary
 def report_experts_command(
-    data: list[Path] = typer.Argument(..., help="demonstration dataset directories written by `probeflow-eval collect`"),
+    data: list[Path] = typer.Argument(
+        ..., help="demonstration dataset directories written by `probeflow-eval collect`"
+    ),
     out: Path | None = typer.Option(None, "--out", help="markdown file to write (default: print)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a file already at --out"),
 ) -> None:
@@ -238,7 +294,9 @@ def export_command(
     policy: str = typer.Option(..., "--policy", help="checkpoint directory or bundled name"),
     out: Path = typer.Option(..., "--out", help="directory to write (e.g. policies/<name> to bundle it)"),
     dtype: str = typer.Option("float16", "--dtype", help="storage dtype of the weights: float32, float16, bfloat16"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out (never the source)"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace a checkpoint already at --out (never the source)"
+    ),
 ) -> None:
     """Copy a checkpoint with its weights stored in a smaller dtype (bundled policies use float16)."""
     from probeflow_eval.policies import export_policy
@@ -275,8 +333,12 @@ def run_command(
     device: str | None = _run_option("device"),
     videos: int | None = _run_option("videos"),
     record_chunks: bool | None = _run_option("record_chunks"),
-    config: Path | None = typer.Option(None, "--config", help="rerun the config stored in a run directory's "
-                                       "manifest.json (leave the other run flags out; --out, --workers, --backend apply)"),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        help="rerun the config stored in a run directory's "
+        "manifest.json (leave the other run flags out; --out, --workers, --backend apply)",
+    ),
     workers: int = _WORKERS,
     backend: str = _BACKEND,
     out: Path = typer.Option(Path("runs/default"), "--out", help="run directory (rerunning resumes it)"),
@@ -284,9 +346,19 @@ def run_command(
     """Evaluate a policy under several solvers on the same seeded episodes; prints the paper-style table."""
     from probeflow_eval.run import RunConfig
 
-    given = dict(suite=suite, tasks=tasks, policy=policy, solvers=solver, episodes=episodes, seeds=seeds,
-                 max_steps=max_steps, n_action_steps=n_action_steps, device=device, videos=videos,
-                 record_chunks=record_chunks)
+    given = dict(
+        suite=suite,
+        tasks=tasks,
+        policy=policy,
+        solvers=solver,
+        episodes=episodes,
+        seeds=seeds,
+        max_steps=max_steps,
+        n_action_steps=n_action_steps,
+        device=device,
+        videos=videos,
+        record_chunks=record_chunks,
+    )
     run_config = RunConfig.from_manifest(config, given) if config is not None else RunConfig.resolve(**given)
     _execute(run_config, out, workers, backend)
 
@@ -327,8 +399,17 @@ def sweep_command(
     from probeflow_eval.run.config import sweep_solvers
 
     solvers = sweep_solvers(parameter, values, base)
-    run_config = RunConfig.resolve(suite=suite, tasks=tasks, policy=policy, solvers=solvers, episodes=episodes,
-                                   seeds=seeds, max_steps=max_steps, n_action_steps=n_action_steps, device=device)
+    run_config = RunConfig.resolve(
+        suite=suite,
+        tasks=tasks,
+        policy=policy,
+        solvers=solvers,
+        episodes=episodes,
+        seeds=seeds,
+        max_steps=max_steps,
+        n_action_steps=n_action_steps,
+        device=device,
+    )
     _execute(run_config, out or Path(f"runs/sweep_{parameter}"), workers, backend)
 
 
@@ -348,8 +429,10 @@ def _execute(config: Any, out: Path, workers: int, backend: str) -> None:
         raise typer.Exit(stop.exit_code) from None
     except RunErrors as errors:
         typer.echo(markdown_table(errors.summaries) + f"\n\nresults: {out}")
-        typer.echo(f"error: {' '.join(str(errors).split())}; fix the cause and rerun to retry them: "
-                   f"{config.command(out)}", err=True)
+        typer.echo(
+            f"error: {' '.join(str(errors).split())}; fix the cause and rerun to retry them: {config.command(out)}",
+            err=True,
+        )
         raise typer.Exit(EXIT_FAULT) from None
     typer.echo(markdown_table(summaries) + "\n\n" + per_task_table(summaries) + f"\n\nresults: {out}")
 
@@ -368,17 +451,21 @@ def _replay_option(cls_name: str, name: str, flag: str, text: str) -> Any:
 @boundary
 def fidelity_command(
     run: Path = typer.Argument(..., help="a run directory made with `probeflow-eval run --record-chunks`"),
-    solver: list[str] | None = typer.Option(None, "--solver", help="solver spec to replay, repeatable (default: the "
-                                            "run's own)"),
-    reference: str | None = _replay_option("FidelityConfig", "reference", "--reference", "the solve errors are "
-                                           "measured against"),
-    tolerance: float | None = _replay_option("FidelityConfig", "tolerance", "--tolerance", "chunk RMS error "
-                                             "(normalised actions) the oracle must meet"),
+    solver: list[str] | None = typer.Option(
+        None, "--solver", help="solver spec to replay, repeatable (default: the run's own)"
+    ),
+    reference: str | None = _replay_option(
+        "FidelityConfig", "reference", "--reference", "the solve errors are measured against"
+    ),
+    tolerance: float | None = _replay_option(
+        "FidelityConfig", "tolerance", "--tolerance", "chunk RMS error (normalised actions) the oracle must meet"
+    ),
     seeds: str | None = typer.Option(None, "--seeds", help="only chunks recorded under these seeds (default: all)"),
     recorded_under: str | None = typer.Option(None, "--recorded-under", help="only chunks recorded under this solver"),
     max_chunks: int | None = typer.Option(None, "--max-chunks", help="replay at most this many chunks (>= 1)"),
-    out: Path | None = typer.Option(None, "--out", help="markdown file (.md) to write, its JSON and PNG plot beside "
-                                    "it; default: print"),
+    out: Path | None = typer.Option(
+        None, "--out", help="markdown file (.md) to write, its JSON and PNG plot beside it; default: print"
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace files already at --out"),
 ) -> None:
     """Replay recorded chunks under any solvers, offline: error against a reference, NFE, ms, the Euler oracle."""
@@ -387,8 +474,15 @@ def fidelity_command(
 
     if out is not None:
         check_report(run, out, overwrite)  # before the replay, which can take minutes
-    config = FidelityConfig.resolve(run, solvers=solver, reference=reference, tolerance=tolerance, seeds=seeds,
-                                    recorded_under=recorded_under, max_chunks=max_chunks)
+    config = FidelityConfig.resolve(
+        run,
+        solvers=solver,
+        reference=reference,
+        tolerance=tolerance,
+        seeds=seeds,
+        recorded_under=recorded_under,
+        max_chunks=max_chunks,
+    )
     result = config.replay()
     if out is None:
         typer.echo(markdown(result))
@@ -402,25 +496,39 @@ def fidelity_command(
 def calibrate_command(
     run: Path = typer.Argument(..., help="a run directory made with `probeflow-eval run --record-chunks`"),
     family: str = typer.Option(..., "--family", help="euler, probeflow or probe_table"),
-    tolerance: float | None = typer.Option(None, "--tolerance", help="the error statistic to meet (chunk RMS, normalised)"),
+    tolerance: float | None = typer.Option(
+        None, "--tolerance", help="the error statistic to meet (chunk RMS, normalised)"
+    ),
     nfe_budget: float | None = typer.Option(None, "--nfe-budget", help="the mean NFE per chunk not to exceed"),
-    statistic: str | None = _replay_option("CalibrateConfig", "statistic", "--statistic", "mean or p95 of the chunk "
-                                           "errors"),
-    base: str | None = typer.Option(None, "--base", help="probeflow family: the spec epsilon is set on (e.g. "
-                                    "probeflow:n_max=20)"),
+    statistic: str | None = _replay_option(
+        "CalibrateConfig", "statistic", "--statistic", "mean or p95 of the chunk errors"
+    ),
+    base: str | None = typer.Option(
+        None, "--base", help="probeflow family: the spec epsilon is set on (e.g. probeflow:n_max=20)"
+    ),
     fit_seeds: str | None = typer.Option(None, "--fit-seeds", help="seeds to fit on (default: all but the last)"),
     test_seeds: str | None = typer.Option(None, "--test-seeds", help="held-out seeds (default: the others)"),
-    reference: str | None = _replay_option("CalibrateConfig", "reference", "--reference", "the solve errors are "
-                                           "measured against"),
+    reference: str | None = _replay_option(
+        "CalibrateConfig", "reference", "--reference", "the solve errors are measured against"
+    ),
     recorded_under: str | None = typer.Option(None, "--recorded-under", help="only chunks recorded under this solver"),
 ) -> None:
     """Pick a schedule's setting on recorded chunks of some seeds, check it on the others; the last line is the spec."""
     from probeflow_eval.calibrate import markdown
     from probeflow_eval.replay_config import CalibrateConfig
 
-    config = CalibrateConfig.resolve(run, family, tolerance=tolerance, nfe_budget=nfe_budget, statistic=statistic,
-                                     base=base, fit_seeds=fit_seeds, test_seeds=test_seeds, reference=reference,
-                                     recorded_under=recorded_under)
+    config = CalibrateConfig.resolve(
+        run,
+        family,
+        tolerance=tolerance,
+        nfe_budget=nfe_budget,
+        statistic=statistic,
+        base=base,
+        fit_seeds=fit_seeds,
+        test_seeds=test_seeds,
+        reference=reference,
+        recorded_under=recorded_under,
+    )
     result = config.calibrate()
     typer.echo(markdown(result) + "\n\n" + result.chosen.spec)
 

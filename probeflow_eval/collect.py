@@ -91,10 +91,20 @@ class CollectConfig:
         """
         from probeflow_eval._command import command_line
 
-        return command_line("collect", [
-            ("--suite", self.suite), ("--tasks", selection or ",".join(self.tasks)), ("--episodes", self.episodes),
-            ("--style", self.style), ("--seed", self.seed), ("--max-steps", self.max_episode_steps),
-            ("--first-scene", self.first_scene), ("--out", out), ("--workers", workers if workers > 1 else None)])
+        return command_line(
+            "collect",
+            [
+                ("--suite", self.suite),
+                ("--tasks", selection or ",".join(self.tasks)),
+                ("--episodes", self.episodes),
+                ("--style", self.style),
+                ("--seed", self.seed),
+                ("--max-steps", self.max_episode_steps),
+                ("--first-scene", self.first_scene),
+                ("--out", out),
+                ("--workers", workers if workers > 1 else None),
+            ],
+        )
 
 
 #: Each CollectConfig field's default, by name (what the CLI's help shows).
@@ -123,16 +133,21 @@ class CollectInterrupted(Exception):
 
     def __init__(self, signum: int, kept: int, total: int, out: Path) -> None:
         self.signum = signum
-        super().__init__(f"interrupted by {signal.Signals(signum).name}: {kept} of {total} tasks kept in {out} "
-                         "(no meta.json yet)")
+        super().__init__(
+            f"interrupted by {signal.Signals(signum).name}: {kept} of {total} tasks kept in {out} (no meta.json yet)"
+        )
 
     @property
     def exit_code(self) -> int:
         return 128 + self.signum
 
 
-def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], None] | None = None,
-                 should_stop: Callable[[], bool] = lambda: False) -> TaskDemos:
+def collect_task(
+    config: CollectConfig,
+    task: str,
+    on_episode: Callable[[bool], None] | None = None,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> TaskDemos:
     """Every demonstration of ``task``; raises CollectCancelled at the first env step where ``should_stop()``."""
     from probeflow_eval.envs import make_env
 
@@ -176,8 +191,14 @@ def collect_task(config: CollectConfig, task: str, on_episode: Callable[[bool], 
     )
 
 
-def collect(config: CollectConfig, out: str | Path, command: str = "", progress: bool = True,
-            workers: int = 1, overwrite: bool = False) -> dict[str, float]:
+def collect(
+    config: CollectConfig,
+    out: str | Path,
+    command: str = "",
+    progress: bool = True,
+    workers: int = 1,
+    overwrite: bool = False,
+) -> dict[str, float]:
     """Collect every task into ``out``; returns the expert success rate per task.
 
     ``workers > 1`` collects tasks in parallel processes (one task each at a time); every task's episodes and
@@ -189,9 +210,11 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
     out = Path(out)
     journal = _Journal.open(out, config, overwrite)
     from probeflow_eval.run.interrupt import Interrupt  # after the checks: it brings torch, seconds to import
+
     todo = [task for task in config.tasks if task not in journal.done]
     started = time.time()
     with Interrupt() as interrupt, _Bar(config, journal, progress) as bar:
+
         def record(task: str, result: dict[str, Any]) -> None:
             journal.record(task, result)
             bar.task_done(task, result)
@@ -210,8 +233,12 @@ def collect(config: CollectConfig, out: str | Path, command: str = "", progress:
 def _write_task(out: Path, demos: TaskDemos) -> dict[str, Any]:
     """Write one task's .npz; what ``collect.json`` keeps of it (the rest of meta.json comes from the file)."""
     path = write_task_demos(out, demos)
-    return {"sha256": _sha256(path), "expert_success": float(demos.success.mean()), "episodes": len(demos.success),
-            "state_layout": None if demos.state_layout is None else [list(s) for s in demos.state_layout]}
+    return {
+        "sha256": _sha256(path),
+        "expert_success": float(demos.success.mean()),
+        "episodes": len(demos.success),
+        "state_layout": None if demos.state_layout is None else [list(s) for s in demos.state_layout],
+    }
 
 
 def _sha256(path: Path) -> str | None:
@@ -221,8 +248,9 @@ def _sha256(path: Path) -> str | None:
         return None
 
 
-def _meta(config: CollectConfig, out: Path, done: dict[str, dict], command: str, seconds: float,
-          workers: int) -> dict[str, Any]:
+def _meta(
+    config: CollectConfig, out: Path, done: dict[str, dict], command: str, seconds: float, workers: int
+) -> dict[str, Any]:
     with np.load(out / f"{config.tasks[0]}.npz") as first:
         state_dim, action_dim = int(first["state"].shape[1]), int(first["action"].shape[1])
     style = EXPERT_STYLES.get(config.style)
@@ -268,17 +296,28 @@ class _Journal:
         if stored is None:
             stray = [f"{task}.npz" for task in config.tasks if (root / f"{task}.npz").exists()]
             if stray:
-                raise OutputError(f"{root} holds {', '.join(stray[:3])} but no {JOURNAL} saying which collection "
-                                  "wrote them; pass --overwrite to collect them again, or pick another --out")
+                raise OutputError(
+                    f"{root} holds {', '.join(stray[:3])} but no {JOURNAL} saying which collection "
+                    "wrote them; pass --overwrite to collect them again, or pick another --out"
+                )
             journal = cls(root, config, {})
             journal.write()
         elif stored["config"] != _config_json(config):
-            raise OutputError(f"{root} is an unfinished collection of another collect config "
-                              f"({_differences(stored['config'], _config_json(config))}); rerun its own command "
-                              "to resume it, or pass --overwrite to start over")
+            raise OutputError(
+                f"{root} is an unfinished collection of another collect config "
+                f"({_differences(stored['config'], _config_json(config))}); rerun its own command "
+                "to resume it, or pass --overwrite to start over"
+            )
         else:  # kept: what the journal lists, while the file is still the one written
-            journal = cls(root, config, {task: result for task, result in stored["done"].items() if task in config.tasks
-                                         and _sha256(root / f"{task}.npz") == result.get("sha256")})
+            journal = cls(
+                root,
+                config,
+                {
+                    task: result
+                    for task, result in stored["done"].items()
+                    if task in config.tasks and _sha256(root / f"{task}.npz") == result.get("sha256")
+                },
+            )
         _sweep(root, config)
         return journal
 
@@ -287,8 +326,9 @@ class _Journal:
         self.write()
 
     def write(self) -> None:
-        text = json.dumps({"format": JOURNAL_FORMAT, "config": _config_json(self.config), "done": self.done},
-                          indent=2, sort_keys=True)
+        text = json.dumps(
+            {"format": JOURNAL_FORMAT, "config": _config_json(self.config), "done": self.done}, indent=2, sort_keys=True
+        )
         write_text(self.root / JOURNAL, text + "\n")
 
 
@@ -307,8 +347,12 @@ def _read_journal(root: Path) -> dict[str, Any] | None:
         return None
     try:
         stored = json.loads(path.read_text())
-        ok = stored.get("format") == JOURNAL_FORMAT and isinstance(stored.get("config"), dict) \
-            and isinstance(stored.get("done"), dict) and all(isinstance(r, dict) for r in stored["done"].values())
+        ok = (
+            stored.get("format") == JOURNAL_FORMAT
+            and isinstance(stored.get("config"), dict)
+            and isinstance(stored.get("done"), dict)
+            and all(isinstance(r, dict) for r in stored["done"].values())
+        )
     except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
         ok = False
     if not ok:
@@ -342,8 +386,14 @@ class _Bar:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         self.config, self.kept = config, len(journal.done)
-        self.progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TextColumn("{task.fields[sr]}"), TimeRemainingColumn(), disable=not enabled)
+        self.progress = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[sr]}"),
+            TimeRemainingColumn(),
+            disable=not enabled,
+        )
         self.overall: Any = None
 
     def __enter__(self) -> _Bar:
@@ -372,12 +422,17 @@ class _Bar:
         self.progress.update(self.overall, advance=1, sr=f"{task}: expert success {ok}/{n}")
 
     def workers(self, workers: int) -> None:
-        self.overall = self.progress.add_task(f"{len(self.config.tasks)} tasks, {workers} workers",
-                                              total=len(self.config.tasks), completed=self.kept, sr="")
+        self.overall = self.progress.add_task(
+            f"{len(self.config.tasks)} tasks, {workers} workers",
+            total=len(self.config.tasks),
+            completed=self.kept,
+            sr="",
+        )
 
 
-def _collect_here(config: CollectConfig, out: Path, todo: list[str], record: Callable[[str, dict], None],
-                  interrupt: Any, bar: _Bar) -> None:
+def _collect_here(
+    config: CollectConfig, out: Path, todo: list[str], record: Callable[[str, dict], None], interrupt: Any, bar: _Bar
+) -> None:
     for task in todo:
         try:
             demos = collect_task(config, task, bar.episodes(task), interrupt.is_set)
@@ -386,8 +441,9 @@ def _collect_here(config: CollectConfig, out: Path, todo: list[str], record: Cal
         record(task, _write_task(out, demos))
 
 
-def _collect_in_workers(config: CollectConfig, out: Path, todo: list[str], workers: int,
-                        record: Callable[[str, dict], None], interrupt: Any) -> None:
+def _collect_in_workers(
+    config: CollectConfig, out: Path, todo: list[str], workers: int, record: Callable[[str, dict], None], interrupt: Any
+) -> None:
     """``todo`` in ``workers`` spawned processes, fed over pipes; ``record`` runs here as each task is written."""
     import multiprocessing as mp
 
@@ -407,8 +463,10 @@ def _collect_in_workers(config: CollectConfig, out: Path, todo: list[str], worke
             for slot in slots:
                 if slot.conn.closed and slot.task is not None and not interrupt.is_set():
                     slot.process.join(1)
-                    raise ChildProcessError(f"the worker collecting {slot.task} died (exit code "
-                                            f"{slot.process.exitcode}); rerun the command to resume")
+                    raise ChildProcessError(
+                        f"the worker collecting {slot.task} died (exit code "
+                        f"{slot.process.exitcode}); rerun the command to resume"
+                    )
     finally:
         _stop(slots, record)
 

@@ -53,7 +53,9 @@ class SolverFidelity:
 class Oracle:
     tolerance: float
     nfe: float  #: mean fewest Euler steps meeting the tolerance
-    nfe_with_probe: float  #: the same, where a 2-evaluation probe must be paid to learn it (max(N, 2) + 1 unless N <= 2)
+    nfe_with_probe: (
+        float  #: the same, where a 2-evaluation probe must be paid to learn it (max(N, 2) + 1 unless N <= 2)
+    )
     unmet: float  #: share of chunks no N <= ORACLE_MAX_STEPS brings within the tolerance
     steps: np.ndarray  #: per chunk (ORACLE_MAX_STEPS + 1 where unmet)
 
@@ -79,7 +81,9 @@ class Replay:
         with torch.inference_mode():
             device = next(iter(self.model.parameters())).device if hasattr(self.model, "parameters") else "cpu"
             self.device = device
-            self.cond = self.model.encode({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in chunks.obs.items()})
+            self.cond = self.model.encode(
+                {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in chunks.obs.items()}
+            )
             self.x0 = chunks.x0.to(device)
 
     def solve(self, solver: Solver) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -164,12 +168,15 @@ class RecordedRun:
         found = [r for r in self.records if spec is None or r.solver == spec]
         if not found:
             solvers = ", ".join(sorted({r.solver for r in self.records}))
-            raise ValueError(f"--recorded-under {source_solver}: {self.path} recorded no chunks under {spec}; "
-                             f"it recorded chunks under: {solvers}")
+            raise ValueError(
+                f"--recorded-under {source_solver}: {self.path} recorded no chunks under {spec}; "
+                f"it recorded chunks under: {solvers}"
+            )
         return found
 
-    def select(self, seeds: Sequence[int] | None = None, source_solver: str | None = None,
-               flag: str = "--seeds") -> list[EpisodeRecord]:
+    def select(
+        self, seeds: Sequence[int] | None = None, source_solver: str | None = None, flag: str = "--seeds"
+    ) -> list[EpisodeRecord]:
         """The records of ``seeds`` (all if None) recorded under ``source_solver`` (any if None); ValueError
         naming the seeds that have chunks when one asked for has none."""
         pool = self._recorded_under(source_solver)
@@ -178,12 +185,19 @@ class RecordedRun:
         absent = sorted(set(seeds or ()) - set(have))
         if absent:
             under = f" under {canonical_spec(source_solver)}" if source_solver else ""
-            raise ValueError(f"{flag}: no recorded chunks{under} for seed(s) {', '.join(map(str, absent))}; "
-                             f"{self.path} has chunks for seeds {', '.join(map(str, have))}")
+            raise ValueError(
+                f"{flag}: no recorded chunks{under} for seed(s) {', '.join(map(str, absent))}; "
+                f"{self.path} has chunks for seeds {', '.join(map(str, have))}"
+            )
         return [r for r in pool if seeds is None or r.seed in seeds]
 
-    def replay(self, seeds: Sequence[int] | None = None, source_solver: str | None = None,
-               max_chunks: int | None = None, flag: str = "--seeds") -> Replay:
+    def replay(
+        self,
+        seeds: Sequence[int] | None = None,
+        source_solver: str | None = None,
+        max_chunks: int | None = None,
+        flag: str = "--seeds",
+    ) -> Replay:
         chunks = read_chunk_files(self.path, self.select(seeds, source_solver, flag))
         if max_chunks is not None and len(chunks) > max_chunks:
             chunks = chunks.subset(list(range(max_chunks)))
@@ -197,14 +211,16 @@ class RecordedRun:
         return load_policy(self.policy_spec, device="cpu", suite=self.manifest["config"].get("suite"))
 
 
-def load_replay(run: Path, seeds: Sequence[int] | None = None, source_solver: str | None = None,
-                max_chunks: int | None = None) -> tuple[Replay, dict[str, Any]]:
+def load_replay(
+    run: Path, seeds: Sequence[int] | None = None, source_solver: str | None = None, max_chunks: int | None = None
+) -> tuple[Replay, dict[str, Any]]:
     recorded = RecordedRun.open(run)
     return recorded.replay(seeds, source_solver, max_chunks), recorded.manifest
 
 
-def check_request(solvers: Sequence[str], reference: str, tolerance: float, seeds: Sequence[int] | None,
-                  max_chunks: int | None) -> list[SolverChoice]:
+def check_request(
+    solvers: Sequence[str], reference: str, tolerance: float, seeds: Sequence[int] | None, max_chunks: int | None
+) -> list[SolverChoice]:
     """Everything about a fidelity request that can be checked without the run: one line each, before any work."""
     if not tolerance > 0:
         raise ValueError(f"--tolerance must be > 0, got {tolerance}")
@@ -217,9 +233,17 @@ def check_request(solvers: Sequence[str], reference: str, tolerance: float, seed
     return list(choices)
 
 
-def fidelity(run: Path, solvers: Sequence[str], *, reference: str = DEFAULT_REFERENCE,
-             tolerance: float = DEFAULT_TOLERANCE, seeds: Sequence[int] | None = None, source_solver: str | None = None,
-             max_chunks: int | None = None, time_sample: int = 64) -> FidelityResult:
+def fidelity(
+    run: Path,
+    solvers: Sequence[str],
+    *,
+    reference: str = DEFAULT_REFERENCE,
+    tolerance: float = DEFAULT_TOLERANCE,
+    seeds: Sequence[int] | None = None,
+    source_solver: str | None = None,
+    max_chunks: int | None = None,
+    time_sample: int = 64,
+) -> FidelityResult:
     """Every solver's chunk error against ``reference``, NFE and batch-1 ms, plus the per-chunk Euler oracle."""
     from probeflow_eval.policies import set_single_thread
 
@@ -234,14 +258,36 @@ def fidelity(run: Path, solvers: Sequence[str], *, reference: str = DEFAULT_REFE
         x1, nfe, _ = replay.solve(choice.solver)
         err = rms_error(x1, ref)
         ms = replay.time_b1(choice.solver, time_sample)
-        rows.append(SolverFidelity(choice.label, choice.spec, choice.solver.name, len(err), float(nfe.double().mean()),
-                                   float(err.mean()), _quantile(err, 0.5), _quantile(err, 0.95),
-                                   float((err > tolerance).mean()), ms))
+        rows.append(
+            SolverFidelity(
+                choice.label,
+                choice.spec,
+                choice.solver.name,
+                len(err),
+                float(nfe.double().mean()),
+                float(err.mean()),
+                _quantile(err, 0.5),
+                _quantile(err, 0.95),
+                float((err > tolerance).mean()),
+                ms,
+            )
+        )
     errors = euler_errors(replay, ref)
-    curve = [(tol, o.nfe, float(np.take_along_axis(errors, np.minimum(o.steps, len(errors))[None] - 1, 0).mean()))
-             for tol in np.geomspace(errors[-1].mean(), errors[0].mean(), 12) for o in [oracle(errors, float(tol))]]
-    return FidelityResult(Path(run), make_solver(reference).spec, tolerance, len(replay.chunks), rows,
-                          oracle(errors, tolerance), curve, time.perf_counter() - started)
+    curve = [
+        (tol, o.nfe, float(np.take_along_axis(errors, np.minimum(o.steps, len(errors))[None] - 1, 0).mean()))
+        for tol in np.geomspace(errors[-1].mean(), errors[0].mean(), 12)
+        for o in [oracle(errors, float(tol))]
+    ]
+    return FidelityResult(
+        Path(run),
+        make_solver(reference).spec,
+        tolerance,
+        len(replay.chunks),
+        rows,
+        oracle(errors, tolerance),
+        curve,
+        time.perf_counter() - started,
+    )
 
 
 # ------------------------------------------------------------------ output
@@ -253,8 +299,11 @@ def markdown(result: FidelityResult) -> str:
         "",
         "| Solver | NFE | Error mean | p50 | p95 | > tolerance | ms (B=1) |",
         "|---|---:|---:|---:|---:|---:|---:|",
-        *[f"| `{r.label}` | {r.nfe:.2f} | {r.error_mean:.4g} | {r.error_p50:.4g} | {r.error_p95:.4g} "
-          f"| {100 * r.above_tolerance:.1f}% | {r.ms_b1:.2f} |" for r in result.rows],
+        *[
+            f"| `{r.label}` | {r.nfe:.2f} | {r.error_mean:.4g} | {r.error_p50:.4g} | {r.error_p95:.4g} "
+            f"| {100 * r.above_tolerance:.1f}% | {r.ms_b1:.2f} |"
+            for r in result.rows
+        ],
         f"| oracle (fewest Euler steps per chunk with error <= {result.tolerance:g}) | {o.nfe:.2f} | | | "
         f"| {100 * o.unmet:.1f}% | |",
         f"| oracle, paying ProbeFlow's 2-evaluation probe | {o.nfe_with_probe:.2f} | | | | | |",
@@ -298,10 +347,16 @@ def plot_png(result: FidelityResult) -> bytes | None:
 
 def to_json(result: FidelityResult) -> dict[str, Any]:
     o = result.oracle
-    return {"run": str(result.run), "reference": result.reference, "tolerance": result.tolerance, "chunks": result.chunks,
-            "rows": [dataclasses.asdict(r) for r in result.rows],
-            "oracle": {"tolerance": o.tolerance, "nfe": o.nfe, "nfe_with_probe": o.nfe_with_probe, "unmet": o.unmet},
-            "oracle_curve": [list(c) for c in result.oracle_curve], "seconds": result.seconds}
+    return {
+        "run": str(result.run),
+        "reference": result.reference,
+        "tolerance": result.tolerance,
+        "chunks": result.chunks,
+        "rows": [dataclasses.asdict(r) for r in result.rows],
+        "oracle": {"tolerance": o.tolerance, "nfe": o.nfe, "nfe_with_probe": o.nfe_with_probe, "unmet": o.unmet},
+        "oracle_curve": [list(c) for c in result.oracle_curve],
+        "seconds": result.seconds,
+    }
 
 
 def labels_for(run: Path) -> dict[str, str]:

@@ -51,7 +51,9 @@ class EpisodeRecord:
 
     def to_json(self) -> dict[str, Any]:
         """A plain dict; NaN stays NaN here and becomes null in ``_json.dumps``."""
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)}
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)
+        }
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> EpisodeRecord:
@@ -85,11 +87,23 @@ class EpisodeRecord:
         return self.error is not None
 
     @classmethod
-    def errored(cls, *, suite: str, task: str, seed: int, episode: int, solver: str, error: str,
-                wall_s: float = 0.0) -> EpisodeRecord:
+    def errored(
+        cls, *, suite: str, task: str, seed: int, episode: int, solver: str, error: str, wall_s: float = 0.0
+    ) -> EpisodeRecord:
         """An episode a machine fault stopped (a worker died twice, a write failed): no outcome, nothing measured."""
-        return cls(suite=suite, task=task, seed=seed, episode=episode, solver=solver, success=False, env_steps=0,
-                   chunks=0, wall_s=wall_s, error=error, **{name: math.nan for name in _FLOATS if name != "wall_s"})
+        return cls(
+            suite=suite,
+            task=task,
+            seed=seed,
+            episode=episode,
+            solver=solver,
+            success=False,
+            env_steps=0,
+            chunks=0,
+            wall_s=wall_s,
+            error=error,
+            **{name: math.nan for name in _FLOATS if name != "wall_s"},
+        )
 
 
 _FLOATS = ("nfe", "steps", "calls", "similarity", "encoder_ms", "solver_ms", "total_ms", "env_ms", "wall_s")
@@ -98,7 +112,12 @@ _REQUIRED = ("suite", "task", "seed", "episode", "solver", "success", "env_steps
 
 
 def _int(value: Any, name: str = "value") -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value != int(value):
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or value != int(value)
+    ):
         raise ValueError(f"{name} must be an int, got {value!r}")
     return int(value)
 

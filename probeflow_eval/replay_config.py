@@ -46,25 +46,43 @@ class FidelityConfig:
 
     @classmethod
     def resolve(cls, run: Path, *, solvers: Any = None, seeds: str | None = None, **given: Any) -> FidelityConfig:
-        return cls(run=run, solvers=tuple(solvers or ()), seeds=None if seeds is None else ints(seeds, "--seeds"),
-                   **_given(given))
+        return cls(
+            run=run,
+            solvers=tuple(solvers or ()),
+            seeds=None if seeds is None else ints(seeds, "--seeds"),
+            **_given(given),
+        )
 
     def replay(self) -> Any:
         """The offline replay (:func:`probeflow_eval.fidelity.fidelity`), which can take minutes."""
         from probeflow_eval.fidelity import fidelity, labels_for
 
         specs = list(self.solvers) or list(labels_for(self.run).values())
-        return fidelity(self.run, specs, reference=self.reference, tolerance=self.tolerance, max_chunks=self.max_chunks,
-                        seeds=None if self.seeds is None else list(self.seeds), source_solver=self.recorded_under)
+        return fidelity(
+            self.run,
+            specs,
+            reference=self.reference,
+            tolerance=self.tolerance,
+            max_chunks=self.max_chunks,
+            seeds=None if self.seeds is None else list(self.seeds),
+            source_solver=self.recorded_under,
+        )
 
     def command(self, out: Any) -> str:
         """The ``probeflow-eval fidelity`` line that writes this report to ``out``."""
-        return command_line("fidelity", [
-            *(("--solver", s) for s in self.solvers), ("--reference", self.reference),
-            ("--tolerance", f"{self.tolerance:g}"),
-            ("--seeds", None if self.seeds is None else ",".join(map(str, self.seeds))),
-            ("--recorded-under", self.recorded_under or None), ("--max-chunks", self.max_chunks), ("--out", out),
-        ], positional=[self.run])
+        return command_line(
+            "fidelity",
+            [
+                *(("--solver", s) for s in self.solvers),
+                ("--reference", self.reference),
+                ("--tolerance", f"{self.tolerance:g}"),
+                ("--seeds", None if self.seeds is None else ",".join(map(str, self.seeds))),
+                ("--recorded-under", self.recorded_under or None),
+                ("--max-chunks", self.max_chunks),
+                ("--out", out),
+            ],
+            positional=[self.run],
+        )
 
 
 def _calibrate_default(name: str) -> Any:
@@ -88,19 +106,32 @@ class CalibrateConfig:
     recorded_under: str | None = None
 
     @classmethod
-    def resolve(cls, run: Path, family: str, *, fit_seeds: str | None = None, test_seeds: str | None = None,
-                **given: Any) -> CalibrateConfig:
+    def resolve(
+        cls, run: Path, family: str, *, fit_seeds: str | None = None, test_seeds: str | None = None, **given: Any
+    ) -> CalibrateConfig:
         # An empty seed list is "not given", as it always was on the command line.
-        return cls(run=run, family=family, fit_seeds=ints(fit_seeds, "--fit-seeds") if fit_seeds else None,
-                   test_seeds=ints(test_seeds, "--test-seeds") if test_seeds else None, **_given(given))
+        return cls(
+            run=run,
+            family=family,
+            fit_seeds=ints(fit_seeds, "--fit-seeds") if fit_seeds else None,
+            test_seeds=ints(test_seeds, "--test-seeds") if test_seeds else None,
+            **_given(given),
+        )
 
     def calibrate(self) -> Any:
         """The calibration (:func:`probeflow_eval.calibrate.calibrate`)."""
-        return calibrate(self.run, self.family, tolerance=self.tolerance, nfe_budget=self.nfe_budget,
-                         statistic=self.statistic, base=self.base,
-                         fit_seeds=None if self.fit_seeds is None else list(self.fit_seeds),
-                         test_seeds=None if self.test_seeds is None else list(self.test_seeds),
-                         reference=self.reference, source_solver=self.recorded_under)
+        return calibrate(
+            self.run,
+            self.family,
+            tolerance=self.tolerance,
+            nfe_budget=self.nfe_budget,
+            statistic=self.statistic,
+            base=self.base,
+            fit_seeds=None if self.fit_seeds is None else list(self.fit_seeds),
+            test_seeds=None if self.test_seeds is None else list(self.test_seeds),
+            reference=self.reference,
+            source_solver=self.recorded_under,
+        )
 
 
 def default_of(cls: type, name: str) -> Any:

@@ -64,8 +64,15 @@ def _labels(manifests: list[dict[str, Any]]) -> dict[str, str]:
 DEFAULT_TITLE = "probeflow-eval report"
 
 
-def write_markdown(run_dirs: list[Path], out: Path, title: str = DEFAULT_TITLE, plots: bool = True,
-                   fidelity: Path | None = None, *, overwrite: bool = False) -> Path:
+def write_markdown(
+    run_dirs: list[Path],
+    out: Path,
+    title: str = DEFAULT_TITLE,
+    plots: bool = True,
+    fidelity: Path | None = None,
+    *,
+    overwrite: bool = False,
+) -> Path:
     """The report of ``run_dirs``; ``fidelity`` (a JSON written by ``probeflow-eval fidelity --out``) adds the
     solvers' offline chunk errors next to their closed-loop success, with the rank correlation.
 
@@ -80,8 +87,19 @@ def write_markdown(run_dirs: list[Path], out: Path, title: str = DEFAULT_TITLE, 
     stats = analyze(records, _labels(manifests), partition, offline["rows"] if offline is not None else None)
     figures, notes = _figure_plan(records, stats, out) if plots else ([], [])
     _check_report_outputs([out, *(f.path for f in figures)], run_dirs, fidelity, overwrite)
-    text = _markdown(run_dirs, out, title, records, manifests, stats, partition, fidelity, offline,
-                     [(f.caption, f.path) for f in figures], notes)
+    text = _markdown(
+        run_dirs,
+        out,
+        title,
+        records,
+        manifests,
+        stats,
+        partition,
+        fidelity,
+        offline,
+        [(f.caption, f.path) for f in figures],
+        notes,
+    )
     pngs = {f.path: _png(f) for f in figures}
     make_dir(out.parent)
     write_together({**pngs, out: text.encode()})
@@ -103,17 +121,30 @@ def refuse_inside(outputs: list[Path], directories: list[Path], what: str) -> No
     for out in outputs:
         for directory in directories:
             if Path(out).resolve().is_relative_to(Path(directory).resolve()):
-                raise OutputError(f"--out {out} is inside {directory}, a {what} this command reads; "
-                                  "write the report outside it")
+                raise OutputError(
+                    f"--out {out} is inside {directory}, a {what} this command reads; write the report outside it"
+                )
 
 
-def _markdown(run_dirs: list[Path], out: Path, title: str, records: list[EpisodeRecord],
-              manifests: list[dict[str, Any]], stats: Analysis, partition: dict[str, list[str]],
-              fidelity: Path | None, offline: dict[str, Any] | None, figures: list[tuple[str, Path]],
-              notes: list[str]) -> str:
+def _markdown(
+    run_dirs: list[Path],
+    out: Path,
+    title: str,
+    records: list[EpisodeRecord],
+    manifests: list[dict[str, Any]],
+    stats: Analysis,
+    partition: dict[str, list[str]],
+    fidelity: Path | None,
+    offline: dict[str, Any] | None,
+    figures: list[tuple[str, Path]],
+    notes: list[str],
+) -> str:
     m0 = manifests[0]
-    command = command_line("report markdown", [("--out", out), ("--title", None if title == DEFAULT_TITLE else title),
-                                               ("--fidelity", fidelity)], positional=run_dirs)
+    command = command_line(
+        "report markdown",
+        [("--out", out), ("--title", None if title == DEFAULT_TITLE else title), ("--fidelity", fidelity)],
+        positional=run_dirs,
+    )
     summaries = stats.summaries
     similarity = similarity_table(summaries)
     lines = [
@@ -150,9 +181,12 @@ def _markdown(run_dirs: list[Path], out: Path, title: str, records: list[Episode
         "",
         "## Provenance",
         "",
-        *[f"- `{m['command']}` (git {str(m.get('git_revision'))[:10]}, torch {m['versions'].get('torch')}, "
-          f"mujoco {m['versions'].get('mujoco')}, {m['torch_threads']} torch thread(s), {m['hardware'].get('cpus')} CPUs)"
-          for m in manifests],
+        *[
+            f"- `{m['command']}` (git {str(m.get('git_revision'))[:10]}, torch {m['versions'].get('torch')}, "
+            f"mujoco {m['versions'].get('mujoco')}, {m['torch_threads']} torch thread(s), "
+            f"{m['hardware'].get('cpus')} CPUs)"
+            for m in manifests
+        ],
         f"- report: `{command}`",
         "",
     ]
@@ -173,17 +207,24 @@ def _group_section(stats: Analysis, partition: dict[str, list[str]], tasks: set[
     table = group_table(stats.groups, partition, tasks)
     if not table:
         return []
-    return ["## By task group (success %)", "",
-            "Groups pool their tasks' episodes over all seeds. Two overall averages, as papers report them: "
-            "episode-weighted (every task weighs by its episodes; the table above) and the mean of the groups "
-            "(Evo-1's \"Average\": every group weighs the same however many tasks it holds), each as mean ± std "
-            "over seeds.", "", table, ""]
+    return [
+        "## By task group (success %)",
+        "",
+        "Groups pool their tasks' episodes over all seeds. Two overall averages, as papers report them: "
+        "episode-weighted (every task weighs by its episodes; the table above) and the mean of the groups "
+        '(Evo-1\'s "Average": every group weighs the same however many tasks it holds), each as mean ± std '
+        "over seeds.",
+        "",
+        table,
+        "",
+    ]
 
 
 def read_fidelity(path: Path) -> dict[str, Any]:
     """The JSON ``probeflow-eval fidelity --out`` writes, read and checked whole (every row, not only those of
     solvers the runs share), so a bad file is refused before any report file is written. Returns its reference,
     its chunk count and its rows by spec."""
+
     def bad(why: str) -> ValueError:
         return ValueError(f"--fidelity {path}: {why}; expected the JSON `probeflow-eval fidelity --out` writes")
 
@@ -219,11 +260,17 @@ def _is_number(value: Any) -> bool:
 
 
 def _offline_section(comparison: OfflineComparison, fidelity: Path | None, offline: dict[str, Any]) -> list[str]:
-    return ["## Offline chunk error against closed-loop success", "",
-            f"Offline errors from `{fidelity}` ({offline['chunks']} recorded chunks, "
-            f"against `{offline['reference']}`). "
-            f"Spearman's rank correlation of success with the mean error: {comparison.rho_mean:.2f}, with the p95 "
-            f"error: {comparison.rho_p95:.2f} (negative: more error, less success).", "", offline_table(comparison), ""]
+    return [
+        "## Offline chunk error against closed-loop success",
+        "",
+        f"Offline errors from `{fidelity}` ({offline['chunks']} recorded chunks, "
+        f"against `{offline['reference']}`). "
+        f"Spearman's rank correlation of success with the mean error: {comparison.rho_mean:.2f}, with the p95 "
+        f"error: {comparison.rho_p95:.2f} (negative: more error, less success).",
+        "",
+        offline_table(comparison),
+        "",
+    ]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,24 +292,38 @@ def _figure_plan(records: list[EpisodeRecord], stats: Analysis, out: Path) -> tu
         import matplotlib.pyplot  # noqa: F401  (drawn in _png; imported here so a broken install shows no figure)
     except ImportError:
         return [], []
+
     def beside(suffix: str) -> Path:  # <report stem><suffix>.png, next to the report
         return out.with_name(out.stem + suffix + ".png")
 
     summaries = stats.summaries
     dominated = {b.summary.solver for b in stats.baselines if b.dominated}
-    made = [_Figure("success vs NFE, per solver family", beside("_pareto"),
-                    partial(_pareto_plot, summaries=summaries, dominated=dominated))]
+    made = [
+        _Figure(
+            "success vs NFE, per solver family",
+            beside("_pareto"),
+            partial(_pareto_plot, summaries=summaries, dominated=dominated),
+        )
+    ]
     notes = []
     probe = [s for s in summaries if s.probed_chunks]
     if probe:
-        made.append(_Figure("ProbeFlow S and N histograms", beside("_probe"),
-                            partial(_probe_plot, records=records, probe=probe)))
+        made.append(
+            _Figure(
+                "ProbeFlow S and N histograms", beside("_probe"), partial(_probe_plot, records=records, probe=probe)
+            )
+        )
         shown = _allocation_episodes(records, probe[-1])
         if not shown:
             notes.append(f"No step-allocation figure: `{probe[-1].label}` had no successful episode to show.")
         else:
-            made.append(_Figure("step allocation along an episode", beside("_allocation"),
-                                partial(_allocation_plot, shown=shown, s=probe[-1])))
+            made.append(
+                _Figure(
+                    "step allocation along an episode",
+                    beside("_allocation"),
+                    partial(_allocation_plot, shown=shown, s=probe[-1]),
+                )
+            )
     sweep = _probe_dt_sweep(summaries)
     if sweep:
         made.append(_Figure("probe_dt ablation", beside("_probe_dt"), partial(_probe_dt_plot, sweep=sweep)))
@@ -278,14 +339,31 @@ def _pareto_plot(plt: Any, summaries: list[SolverSummary], dominated: set[str]) 
         families.setdefault(solver_family(s.solver), []).append(s)
     for name, members in families.items():
         members = sorted(members, key=lambda s: (s.nfe, euler_steps(s.solver) or 0))
-        line, = ax.plot([s.nfe for s in members], [100 * s.success_mean for s in members], "-", alpha=0.6,
-                        label=f"{name} ({len(members)})")
+        (line,) = ax.plot(
+            [s.nfe for s in members],
+            [100 * s.success_mean for s in members],
+            "-",
+            alpha=0.6,
+            label=f"{name} ({len(members)})",
+        )
         for s in members:
             filled = s.solver not in dominated
-            ax.errorbar(s.nfe, 100 * s.success_mean, yerr=100 * s.success_std, fmt="o", capsize=2, color=line.get_color(),
-                        markerfacecolor=line.get_color() if filled else "white")
-            ax.annotate(s.label.split(":", 1)[-1] if len(members) > 1 else s.label, (s.nfe, 100 * s.success_mean),
-                        fontsize=6, xytext=(3, 3), textcoords="offset points")
+            ax.errorbar(
+                s.nfe,
+                100 * s.success_mean,
+                yerr=100 * s.success_std,
+                fmt="o",
+                capsize=2,
+                color=line.get_color(),
+                markerfacecolor=line.get_color() if filled else "white",
+            )
+            ax.annotate(
+                s.label.split(":", 1)[-1] if len(members) > 1 else s.label,
+                (s.nfe, 100 * s.success_mean),
+                fontsize=6,
+                xytext=(3, 3),
+                textcoords="offset points",
+            )
     ax.legend(fontsize=7, loc="lower right")
     ax.set_xscale("log")
     ax.set_xlabel("mean NFE per chunk (log)")

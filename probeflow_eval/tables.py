@@ -21,7 +21,8 @@ def markdown_table(summaries: list[SolverSummary]) -> str:
     for s in summaries:
         lo, hi = s.success_ci95
         lines.append(
-            f"| `{s.label}` | {s.steps:.1f} | {s.nfe:.1f} |" + (f" {_or_dash(s.calls)} |" if calls else "")
+            f"| `{s.label}` | {s.steps:.1f} | {s.nfe:.1f} |"
+            + (f" {_or_dash(s.calls)} |" if calls else "")
             + f" {s.encoder_ms:.2f} | {s.solver_ms:.2f} | {s.total_ms:.2f} "
             f"| {100 * s.success_mean:.1f} ± {_std(s)} | {100 * lo:.0f}–{100 * hi:.0f} |"
             + (f" {s.errors} |" if errors else "")
@@ -45,14 +46,18 @@ def per_task_table(summaries: list[SolverSummary], partition: Mapping[str, Seque
     if len(tasks) <= _TASK_COLUMNS:
         lines = ["| Method | " + " | ".join(tasks) + " |", "|---|" + "---:|" * len(tasks)]
         for s in summaries:
-            lines.append(f"| `{s.label}` | " + " | ".join(f"{100 * s.per_task.get(t, math.nan):.0f}" for t in tasks) + " |")
+            lines.append(
+                f"| `{s.label}` | " + " | ".join(f"{100 * s.per_task.get(t, math.nan):.0f}" for t in tasks) + " |"
+            )
         return "\n".join(lines)
     group_of = {t: g for g, members in (partition or {}).items() for t in members}
     rank = {g: i for i, g in enumerate(partition or {})}
     tasks.sort(key=lambda t: (rank.get(group_of.get(t, ""), len(rank)), t))
     grouped = bool(group_of)
-    lines = ["| Task |" + (" Group |" if grouped else "") + "".join(f" `{s.label}` |" for s in summaries),
-             "|---|" + ("---|" if grouped else "") + "---:|" * len(summaries)]
+    lines = [
+        "| Task |" + (" Group |" if grouped else "") + "".join(f" `{s.label}` |" for s in summaries),
+        "|---|" + ("---|" if grouped else "") + "---:|" * len(summaries),
+    ]
     for t in tasks:
         cells = "".join(f" {100 * s.per_task[t]:.0f} |" if t in s.per_task else " - |" for s in summaries)
         lines.append(f"| {t} |" + (f" {group_of.get(t, '-')} |" if grouped else "") + cells)
@@ -72,8 +77,10 @@ def group_table(rows: list[GroupSummary], partition: Mapping[str, Sequence[str]]
         return f"{100 * mean:.1f} ± {100 * std:.1f}" if math.isfinite(std) else f"{100 * mean:.1f}"
 
     head = "".join(f" {g.replace('_', ' ')} ({counts[g]}) |" for g in names)
-    lines = ["| Method |" + head + " Average, episode-weighted | Average, mean of groups |",
-             "|---|" + "---:|" * (len(names) + 2)]
+    lines = [
+        "| Method |" + head + " Average, episode-weighted | Average, mean of groups |",
+        "|---|" + "---:|" * (len(names) + 2),
+    ]
     for r in rows:
         cells = "".join(f" {100 * r.groups[g]:.1f} |" if g in r.groups else " - |" for g in names)
         lines.append(f"| `{r.label}` |{cells} {avg(r.episode_weighted)} | {avg(r.group_mean)} |")
@@ -83,9 +90,12 @@ def group_table(rows: list[GroupSummary], partition: Mapping[str, Sequence[str]]
 def similarity_table(summaries: list[SolverSummary]) -> str:
     """ProbeFlow's probe S quantiles and step allocation, for the solvers that probe; '' when none does."""
     rows = [
-        f"| `{s.label}` | {s.probed_chunks} | {s.similarity_p5:.4f} | {s.similarity_p50:.4f} | {s.similarity_p95:.4f} | "
-        + ", ".join(f"N={n}: {100 * share:.0f}%" for n, share in s.step_share.items()) + " |"
-        for s in summaries if s.probed_chunks
+        f"| `{s.label}` | {s.probed_chunks} | {s.similarity_p5:.4f} | {s.similarity_p50:.4f} "
+        f"| {s.similarity_p95:.4f} | "
+        + ", ".join(f"N={n}: {100 * share:.0f}%" for n, share in s.step_share.items())
+        + " |"
+        for s in summaries
+        if s.probed_chunks
     ]
     if not rows:
         return ""
@@ -102,18 +112,24 @@ def verdict_text(v: Verdict) -> str:
     ref, fixed, best = v.reference, v.fixed, v.adaptive
     if ref is None or fixed is None:
         return "No fixed Euler in these runs, so no schedule can be compared with a fixed step count."
-    head = (f"Reaching `{ref.label}`'s success ({100 * ref.success_mean:.1f}%, within its 95% interval, >= "
-            f"{100 * ref.success_ci95[0]:.0f}%): the cheapest fixed step count is `{fixed.label}` at "
-            f"{fixed.nfe:.1f} NFE")
+    head = (
+        f"Reaching `{ref.label}`'s success ({100 * ref.success_mean:.1f}%, within its 95% interval, >= "
+        f"{100 * ref.success_ci95[0]:.0f}%): the cheapest fixed step count is `{fixed.label}` at "
+        f"{fixed.nfe:.1f} NFE"
+    )
     if best is None:
         return head + "; no other schedule reaches it."
     if v.versus is None:
-        return (head + f", and no other schedule reaches it for less (the cheapest, `{best.label}`, takes "
-                f"{best.nfe:.1f} NFE): fixed Euler wins here.")
+        return (
+            head + f", and no other schedule reaches it for less (the cheapest, `{best.label}`, takes "
+            f"{best.nfe:.1f} NFE): fixed Euler wins here."
+        )
     test = v.versus
-    return (head + f"; `{best.label}` reaches it at {best.nfe:.1f} NFE ({fixed.nfe / best.nfe:.2f}x fewer), "
-            f"{100 * test.difference:+.1f} points against `{fixed.label}` on the same {test.episodes} episodes "
-            f"(McNemar p = {test.p_value:.2g}): the adaptive schedule wins on NFE.")
+    return (
+        head + f"; `{best.label}` reaches it at {best.nfe:.1f} NFE ({fixed.nfe / best.nfe:.2f}x fewer), "
+        f"{100 * test.difference:+.1f} points against `{fixed.label}` on the same {test.episodes} episodes "
+        f"(McNemar p = {test.p_value:.2g}): the adaptive schedule wins on NFE."
+    )
 
 
 def baseline_table(rows: list[Baseline]) -> str:
@@ -128,18 +144,28 @@ def baseline_table(rows: list[Baseline]) -> str:
         if b.versus is None or b.euler_at_nfe is None:
             vs = "none | | | "
         else:
-            vs = (f"`{b.euler_at_nfe.label}` | {100 * b.versus.difference:+.1f} | {b.versus.a_only} / {b.versus.b_only} "
-                  f"| {b.versus.p_value:.2g}")
-        lines.append(f"| `{s.label}` | {s.nfe:.1f} | {100 * s.success_mean:.1f} | {100 * lo:.0f}–{100 * hi:.0f} | "
-                     f"{cheapest} | {vs} | {'yes' if b.dominated else ''} |")
+            vs = (
+                f"`{b.euler_at_nfe.label}` | {100 * b.versus.difference:+.1f} | {b.versus.a_only} / {b.versus.b_only} "
+                f"| {b.versus.p_value:.2g}"
+            )
+        lines.append(
+            f"| `{s.label}` | {s.nfe:.1f} | {100 * s.success_mean:.1f} | {100 * lo:.0f}–{100 * hi:.0f} | "
+            f"{cheapest} | {vs} | {'yes' if b.dominated else ''} |"
+        )
     return "\n".join(lines)
+
 
 def offline_table(comparison: OfflineComparison) -> str:
     """Each solver's offline chunk error next to its closed-loop success."""
-    lines = ["| Method | NFE (closed loop) | offline error mean | offline error p95 | success % |",
-             "|---|---:|---:|---:|---:|"]
-    lines += [f"| `{r.summary.label}` | {r.summary.nfe:.1f} | {r.error_mean:.4f} | {r.error_p95:.4f} "
-              f"| {100 * r.summary.success_mean:.1f} |" for r in comparison.rows]
+    lines = [
+        "| Method | NFE (closed loop) | offline error mean | offline error p95 | success % |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    lines += [
+        f"| `{r.summary.label}` | {r.summary.nfe:.1f} | {r.error_mean:.4f} | {r.error_p95:.4f} "
+        f"| {100 * r.summary.success_mean:.1f} |"
+        for r in comparison.rows
+    ]
     return "\n".join(lines)
 
 
@@ -150,11 +176,17 @@ def expert_success_table(datasets: Iterable[tuple[str, str, ExpertSuccess]]) -> 
     for name, style, e in datasets:
         for t in e.tasks:
             per_mode = ", ".join(f"mode {m}: {ok}/{n}" for m, (ok, n) in t.modes.items()) if len(t.modes) > 1 else "-"
-            lines.append(f"| `{name}` | `{style}` | {t.task} | {t.scenes} | {t.successes}/{t.episodes} "
-                         f"({100 * t.successes / t.episodes:.0f}%) | {per_mode} |")
+            lines.append(
+                f"| `{name}` | `{style}` | {t.task} | {t.scenes} | {t.successes}/{t.episodes} "
+                f"({100 * t.successes / t.episodes:.0f}%) | {per_mode} |"
+            )
         for g in e.groups:
-            lines.append(f"| `{name}` | `{style}` | **{g.group.replace('_', ' ')}** ({g.tasks} tasks) | | "
-                         f"{g.successes}/{g.episodes} ({100 * g.successes / g.episodes:.1f}%) | |")
-        lines.append(f"| `{name}` | `{style}` | **all** | | **{e.successes}/{e.episodes} "
-                     f"({100 * e.successes / max(e.episodes, 1):.1f}%)** | |")
+            lines.append(
+                f"| `{name}` | `{style}` | **{g.group.replace('_', ' ')}** ({g.tasks} tasks) | | "
+                f"{g.successes}/{g.episodes} ({100 * g.successes / g.episodes:.1f}%) | |"
+            )
+        lines.append(
+            f"| `{name}` | `{style}` | **all** | | **{e.successes}/{e.episodes} "
+            f"({100 * e.successes / max(e.episodes, 1):.1f}%)** | |"
+        )
     return "\n".join(lines)

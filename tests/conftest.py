@@ -19,9 +19,24 @@ def checkpoint(tmp_path_factory):
     assert res.exit_code == 0, res.output
     meta = json.loads((root / "demos" / "meta.json").read_text())
     assert meta["command"].startswith("probeflow-eval collect") and meta["expert_success"] == {"reach-v3": 1.0}
-    res = cli.invoke(app, ["train", "--data", str(root / "demos"), "--out", str(root / "ckpt"), "--steps", "20",
-                           "--batch-size", "32", "--width", "32", "--blocks", "1", "--no-progress"])
+    res = cli.invoke(
+        app,
+        [
+            "train",
+            "--data",
+            str(root / "demos"),
+            "--out",
+            str(root / "ckpt"),
+            "--steps",
+            "20",
+            "--batch-size",
+            "32",
+            "--width",
+            "32",
+            "--blocks",
+            "1",
+            "--no-progress",
+        ],
+    )
     assert res.exit_code == 0, res.output
     return root / "ckpt"
-
-

@@ -14,10 +14,28 @@ from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.tables import expert_success_table, group_table, markdown_table, per_task_table
 
 
-def record(seed: int, episode: int, success: bool, chunks: int = 2, nfe: float = 4.0, solver: str = "euler:n=4") -> EpisodeRecord:
-    return EpisodeRecord(suite="s", task="t", seed=seed, episode=episode, solver=solver, success=success, env_steps=10,
-                         chunks=chunks, nfe=nfe, steps=nfe, calls=nfe, similarity=float("nan"), encoder_ms=1.0,
-                         solver_ms=2.0, total_ms=3.0, env_ms=0.1, wall_s=0.1)
+def record(
+    seed: int, episode: int, success: bool, chunks: int = 2, nfe: float = 4.0, solver: str = "euler:n=4"
+) -> EpisodeRecord:
+    return EpisodeRecord(
+        suite="s",
+        task="t",
+        seed=seed,
+        episode=episode,
+        solver=solver,
+        success=success,
+        env_steps=10,
+        chunks=chunks,
+        nfe=nfe,
+        steps=nfe,
+        calls=nfe,
+        similarity=float("nan"),
+        encoder_ms=1.0,
+        solver_ms=2.0,
+        total_ms=3.0,
+        env_ms=0.1,
+        wall_s=0.1,
+    )
 
 
 def test_success_is_mean_and_std_over_seeds_and_chunks_weigh_the_means():
@@ -71,23 +89,32 @@ def test_no_group_table_for_tasks_of_one_group_and_many_tasks_turn_the_task_tabl
     assert lines[2] == "| t00 | even | 100 | 100 |" and lines[-1] == "| t11 | odd | 0 | 0 |"  # grouped, in order
 
 
-@pytest.mark.parametrize("spec,name,n", [
-    ("euler", "euler", 10),  # the registry's default n, not a copy of it
-    ("euler:n=4", "euler", 4),
-    ("rk4:n=4", "rk4", None),
-    ("probe_table:s=0.99,n=5/3,probe_dt=0.5", "probe_table", None),  # an ``n`` of another solver is no Euler N
-    ("probeflow:epsilon=0.002", "probeflow", None),
-    ("nosuch:n=3", "nosuch:n=3", None),  # a solver this install cannot build: a family of its own, no Euler
-])
+@pytest.mark.parametrize(
+    "spec,name,n",
+    [
+        ("euler", "euler", 10),  # the registry's default n, not a copy of it
+        ("euler:n=4", "euler", 4),
+        ("rk4:n=4", "rk4", None),
+        ("probe_table:s=0.99,n=5/3,probe_dt=0.5", "probe_table", None),  # an ``n`` of another solver is no Euler N
+        ("probeflow:epsilon=0.002", "probeflow", None),
+        ("nosuch:n=3", "nosuch:n=3", None),  # a solver this install cannot build: a family of its own, no Euler
+    ],
+)
 def test_families_and_euler_steps_come_from_the_solver_registry(spec, name, n):
     assert (solver_family(spec), euler_steps(spec)) == (name, n)
 
 
 def demos(task: str, success: list[bool], mode: list[int], seed: list[int]) -> TaskDemos:
     e = len(success)
-    return TaskDemos(task=task, state=np.zeros((e, 1), np.float32), action=np.zeros((e, 1), np.float32),
-                     episode_ends=np.arange(1, e + 1), success=np.array(success), mode=np.array(mode),
-                     seed=np.array(seed))
+    return TaskDemos(
+        task=task,
+        state=np.zeros((e, 1), np.float32),
+        action=np.zeros((e, 1), np.float32),
+        episode_ends=np.arange(1, e + 1),
+        success=np.array(success),
+        mode=np.array(mode),
+        seed=np.array(seed),
+    )
 
 
 def test_expert_success_per_task_mode_and_group_and_its_table():
@@ -97,8 +124,10 @@ def test_expert_success_per_task_mode_and_group_and_its_table():
     assert e.tasks[0].modes == {0: (2, 2), 1: (0, 1)} and (e.successes, e.episodes) == (2, 4)
     assert [(g.group, g.tasks, g.successes, g.episodes) for g in e.groups] == [("easy", 1, 2, 3), ("hard", 1, 0, 1)]
     lines = expert_success_table([("d", "two", e)]).splitlines()
-    assert lines[2:] == ["| `d` | `two` | e1 | 2 | 2/3 (67%) | mode 0: 2/2, mode 1: 0/1 |",
-                         "| `d` | `two` | h1 | 1 | 0/1 (0%) | - |",
-                         "| `d` | `two` | **easy** (1 tasks) | | 2/3 (66.7%) | |",
-                         "| `d` | `two` | **hard** (1 tasks) | | 0/1 (0.0%) | |",
-                         "| `d` | `two` | **all** | | **2/4 (50.0%)** | |"]
+    assert lines[2:] == [
+        "| `d` | `two` | e1 | 2 | 2/3 (67%) | mode 0: 2/2, mode 1: 0/1 |",
+        "| `d` | `two` | h1 | 1 | 0/1 (0%) | - |",
+        "| `d` | `two` | **easy** (1 tasks) | | 2/3 (66.7%) | |",
+        "| `d` | `two` | **hard** (1 tasks) | | 0/1 (0.0%) | |",
+        "| `d` | `two` | **all** | | **2/4 (50.0%)** | |",
+    ]

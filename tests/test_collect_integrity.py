@@ -23,14 +23,23 @@ COMMAND = str(Path(sys.executable).with_name("probeflow-eval"))
 ENV = {**os.environ, "MUJOCO_GL": "egl", "PYTHONWARNINGS": "ignore"}  # MetaWorld's warnings are not our stderr
 EXIT_DEADLINE_S = 10  # a hang, not a speed goal: the measured times are in the issue's closing note
 #: long enough that a signal sent when the first task is written finds the others in flight or queued
-SLOW = ["--tasks", "reach-v3,push-v3,door-open-v3,drawer-close-v3", "--episodes", "6", "--max-steps", "150",
-        "--style", "scripted"]
+SLOW = [
+    "--tasks",
+    "reach-v3,push-v3,door-open-v3,drawer-close-v3",
+    "--episodes",
+    "6",
+    "--max-steps",
+    "150",
+    "--style",
+    "scripted",
+]
 TINY = ["--tasks", "reach-v3,push-v3", "--episodes", "2", "--max-steps", "30", "--style", "scripted"]
 
 
 def collect(out: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([COMMAND, "collect", *args, "--out", str(out)], capture_output=True, text=True,
-                          env=ENV, timeout=timeout)
+    return subprocess.run(
+        [COMMAND, "collect", *args, "--out", str(out)], capture_output=True, text=True, env=ENV, timeout=timeout
+    )
 
 
 def start(out: Path, *args: str) -> subprocess.Popen:
@@ -38,8 +47,13 @@ def start(out: Path, *args: str) -> subprocess.Popen:
     not pipes: an orphaned worker holding a pipe open would hang the test instead of failing it."""
     log = out.parent / "collect.log"
     with open(log, "w") as fh:
-        proc = subprocess.Popen([COMMAND, "collect", *args, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=fh,
-                                env=ENV, start_new_session=True)
+        proc = subprocess.Popen(
+            [COMMAND, "collect", *args, "--out", str(out)],
+            stdout=subprocess.DEVNULL,
+            stderr=fh,
+            env=ENV,
+            start_new_session=True,
+        )
     proc.log = log  # type: ignore[attr-defined]
     return proc
 
@@ -59,8 +73,9 @@ def dataset_bytes(root: Path) -> dict[str, bytes]:
     """Every task file's bytes, and meta.json without what may differ between two runs of one collection."""
     files = {p.name: p.read_bytes() for p in root.glob("*.npz")}
     meta = json.loads((root / "meta.json").read_text())
-    files["meta.json"] = json.dumps({k: v for k, v in meta.items() if k not in {"seconds", "command", "workers"}},
-                                    sort_keys=True).encode()
+    files["meta.json"] = json.dumps(
+        {k: v for k, v in meta.items() if k not in {"seconds", "command", "workers"}}, sort_keys=True
+    ).encode()
     return files
 
 
@@ -76,8 +91,11 @@ def _stat(pid: int) -> tuple[str, int, int] | None:
 
 def processes_of(root: int) -> set[int]:
     """Every live process in ``root``'s process group (its session's, here) or descending from it."""
-    live = {pid: st for pid in (int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit())
-            if (st := _stat(pid)) is not None and st[0] != "Z"}
+    live = {
+        pid: st
+        for pid in (int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit())
+        if (st := _stat(pid)) is not None and st[0] != "Z"
+    }
     found = {pid for pid, (_, _, pgid) in live.items() if pgid == root}
     frontier = {root}
     while frontier:
@@ -253,8 +271,9 @@ def bad_out(kind: str, tmp_path: Path, stack: contextlib.ExitStack) -> Path:
     return stack.enter_context(tmpfs(tmp_path / "ro", "ro,size=64k")) / "demos"  # read-only, even for root
 
 
-@pytest.mark.parametrize("kind", ["a file", "under a file", "a link", "under a dangling link", "read-only",
-                                  "a damaged collect.json"])
+@pytest.mark.parametrize(
+    "kind", ["a file", "under a file", "a link", "under a dangling link", "read-only", "a damaged collect.json"]
+)
 def test_an_out_that_cannot_be_written_is_one_line_and_exit_2_before_any_work(tmp_path, kind):
     with contextlib.ExitStack() as stack:
         out = bad_out(kind, tmp_path, stack)

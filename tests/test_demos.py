@@ -12,8 +12,13 @@ from probeflow_eval.data import TaskDemos, load_dataset, write_meta, write_task_
 
 def small_demos(task="toy") -> TaskDemos:
     return TaskDemos(
-        task=task, state=np.arange(12, dtype=np.float32).reshape(6, 2), action=np.ones((6, 1), np.float32),
-        episode_ends=np.array([2, 6]), success=np.array([True, False]), mode=np.array([0, 1]), seed=np.array([5, 6]),
+        task=task,
+        state=np.arange(12, dtype=np.float32).reshape(6, 2),
+        action=np.ones((6, 1), np.float32),
+        episode_ends=np.array([2, 6]),
+        success=np.array([True, False]),
+        mode=np.array([0, 1]),
+        seed=np.array([5, 6]),
     )
 
 
@@ -52,7 +57,7 @@ def test_via_point_modes_detour_to_opposite_sides_and_succeed(tmp_path):
     assert demos.mode.tolist() == [0, 1, 0, 1]
     # the lateral offset 15 steps in, relative to the straight hand -> puck line, has opposite signs per mode
     sides = []
-    for start, end in zip(demos.episode_starts, demos.episode_ends):
+    for start in demos.episode_starts:
         s0, s = demos.state[start], demos.state[start + 15]
         d = (s0[4:6] - s0[0:2]) / np.linalg.norm(s0[4:6] - s0[0:2])
         moved = s[0:2] - s0[0:2]
@@ -151,7 +156,9 @@ def test_expert_table_counts_success_per_task_and_mode(tmp_path):
     from probeflow_eval.cli import app
 
     write_task_demos(tmp_path / "d", small_demos())
-    write_meta(tmp_path / "d", {"suite": "toy", "tasks": ["toy"], "state_dim": 2, "action_dim": 1, "expert_style": "two"})
+    write_meta(
+        tmp_path / "d", {"suite": "toy", "tasks": ["toy"], "state_dim": 2, "action_dim": 1, "expert_style": "two"}
+    )
     res = CliRunner().invoke(app, ["report", "experts", str(tmp_path / "d"), "--out", str(tmp_path / "e.md")])
     assert res.exit_code == 0, res.output
     text = (tmp_path / "e.md").read_text()
@@ -166,7 +173,9 @@ def test_parallel_collection_gives_the_same_dataset(tmp_path):
     pytest.importorskip("metaworld")
     from probeflow_eval.collect import CollectConfig, collect
 
-    config = CollectConfig("metaworld_mt50", ("reach-v3", "push-v3"), episodes=2, style="scripted", max_episode_steps=60)
+    config = CollectConfig(
+        "metaworld_mt50", ("reach-v3", "push-v3"), episodes=2, style="scripted", max_episode_steps=60
+    )
     one = collect(config, tmp_path / "one", progress=False)
     two = collect(config, tmp_path / "two", progress=False, workers=2)
     assert one == two and list(one) == ["reach-v3", "push-v3"]
@@ -187,7 +196,11 @@ def test_collection_records_the_state_layout_where_the_env_names_it(tmp_path):
     from probeflow_eval.envs.libero import TASKS
 
     task = TASKS["libero_object"][0]
-    collect(CollectConfig("libero_object", (task,), episodes=1, style="scripted", max_episode_steps=3), tmp_path, progress=False)
+    collect(
+        CollectConfig("libero_object", (task,), episodes=1, style="scripted", max_episode_steps=3),
+        tmp_path,
+        progress=False,
+    )
     meta = load_dataset(tmp_path).meta
     layout = meta["state_layout"][task]
     assert layout[0] == ["robot0_eef_pos", 3] and sum(w for _, w in layout) == meta["state_dim"]

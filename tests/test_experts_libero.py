@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
-
-from types import SimpleNamespace
 
 from probeflow_eval.envs.libero import TASKS
 from probeflow_eval.experts.libero import LiberoPickPlaceExpert, make_libero_expert
@@ -116,7 +116,9 @@ def test_bowl_rim_modes_succeed_and_their_average_grips_air():
             if branch is None and experts[0].base.phase != "centre":
                 branch = obs["state"][:3].copy()  # where the hand leaves the bowl's centre for a rim end
             obs, _, terminated, truncated, info = env.step(action)
-            lifted = lifted or experts[0].base.phase == "carry" and obs["state"][_slice(bowl, experts[0].base.obj)][2] > 0.05
+            lifted = (
+                lifted or experts[0].base.phase == "carry" and obs["state"][_slice(bowl, experts[0].base.obj)][2] > 0.05
+            )
             if terminated or truncated:
                 return bool(info["is_success"]), lifted, branch
 

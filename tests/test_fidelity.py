@@ -21,26 +21,49 @@ from probeflow_eval.tables import verdict_text
 @pytest.fixture(scope="module")
 def recorded(checkpoint, tmp_path_factory):
     out = tmp_path_factory.mktemp("recorded") / "run"
-    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--solver", "probeflow:epsilon=1e-06,n_max=20",
-                                   "--solver", "euler:n=2", "--episodes", "3", "--seeds", "0,1", "--max-steps", "40",
-                                   "--record-chunks", "--out", str(out)])
+    res = CliRunner().invoke(
+        app,
+        [
+            "run",
+            "--policy",
+            str(checkpoint),
+            "--solver",
+            "probeflow:epsilon=1e-06,n_max=20",
+            "--solver",
+            "euler:n=2",
+            "--episodes",
+            "3",
+            "--seeds",
+            "0,1",
+            "--max-steps",
+            "40",
+            "--record-chunks",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     return out
 
 
 @pytest.mark.sim
 def test_recorded_chunks_replay_the_run_exactly(recorded, checkpoint):
-    from probeflow_eval.fidelity import load_replay
-
     from probeflow_eval import _tree
+    from probeflow_eval.fidelity import load_replay
 
     spec = "probeflow:epsilon=1e-06,n_max=20"
     replay, _ = load_replay(recorded, source_solver=spec)
     # at this epsilon ProbeFlow's N hangs on the last bits of the inputs: replayed alone (batch 1, as in the run)
     # every chunk gets the N the run recorded; batched, float32 sums in another order may move a few
     with torch.inference_mode():
-        steps = torch.cat([make_solver(spec).solve(replay.model.velocity, replay.x0[[i]], _tree.take(replay.cond, torch.tensor([i]))).steps
-                           for i in range(len(replay.chunks))])
+        steps = torch.cat(
+            [
+                make_solver(spec)
+                .solve(replay.model.velocity, replay.x0[[i]], _tree.take(replay.cond, torch.tensor([i])))
+                .steps
+                for i in range(len(replay.chunks))
+            ]
+        )
     recorded_steps = [rec.chunk_steps[i] for rec, i in zip(replay.chunks.source, replay.chunks.index)]
     assert len(recorded_steps) == len(replay.chunks) > 10 and len(set(recorded_steps)) > 1
     assert steps.tolist() == recorded_steps
@@ -48,32 +71,52 @@ def test_recorded_chunks_replay_the_run_exactly(recorded, checkpoint):
 
 @pytest.mark.sim
 def test_fidelity_and_calibrate_commands(recorded, tmp_path):
-    res = CliRunner().invoke(app, ["fidelity", str(recorded), "--solver", "euler:n=1", "--solver", "euler:n=8",
-                                   "--solver", "probeflow", "--reference", "euler:n=64", "--out", str(tmp_path / "f.md")])
+    res = CliRunner().invoke(
+        app,
+        [
+            "fidelity",
+            str(recorded),
+            "--solver",
+            "euler:n=1",
+            "--solver",
+            "euler:n=8",
+            "--solver",
+            "probeflow",
+            "--reference",
+            "euler:n=64",
+            "--out",
+            str(tmp_path / "f.md"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     text = (tmp_path / "f.md").read_text()
     rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("| `")}
     err = {k: float(v.split("|")[3]) for k, v in rows.items()}
     assert err["`euler:n=1`"] > err["`probeflow`"] > err["`euler:n=8`"] > 0  # more steps, closer to the reference
     assert "oracle" in text and "probeflow-eval fidelity" in text
-    res = CliRunner().invoke(app, ["calibrate", str(recorded), "--family", "probeflow", "--tolerance", "0.05",
-                                   "--reference", "euler:n=64"])
+    res = CliRunner().invoke(
+        app, ["calibrate", str(recorded), "--family", "probeflow", "--tolerance", "0.05", "--reference", "euler:n=64"]
+    )
     assert res.exit_code == 0, res.output
     spec = res.output.strip().splitlines()[-1]
     assert make_solver(spec).name == "probeflow" and "tested on seeds [1]" in res.output
-    res = CliRunner().invoke(app, ["calibrate", str(recorded), "--family", "probe_table", "--nfe-budget", "4",
-                                   "--reference", "euler:n=64"])
+    res = CliRunner().invoke(
+        app, ["calibrate", str(recorded), "--family", "probe_table", "--nfe-budget", "4", "--reference", "euler:n=64"]
+    )
     assert res.exit_code == 0, res.output
     assert make_solver(res.output.strip().splitlines()[-1]).name == "probe_table"
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("args,message", [
-    (["--family", "heun", "--tolerance", "0.1"], "unknown calibration family 'heun'"),
-    (["--family", "euler"], "give exactly one of --tolerance E and --nfe-budget B"),
-    (["--family", "euler", "--tolerance", "1e-12"], "no euler setting meets mean error <= 1e-12"),
-    (["--family", "euler", "--tolerance", "0.1", "--fit-seeds", "0", "--test-seeds", "0"], "overlap"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--family", "heun", "--tolerance", "0.1"], "unknown calibration family 'heun'"),
+        (["--family", "euler"], "give exactly one of --tolerance E and --nfe-budget B"),
+        (["--family", "euler", "--tolerance", "1e-12"], "no euler setting meets mean error <= 1e-12"),
+        (["--family", "euler", "--tolerance", "0.1", "--fit-seeds", "0", "--test-seeds", "0"], "overlap"),
+    ],
+)
 def test_calibrate_refuses_bad_requests(recorded, args, message):
     res = CliRunner().invoke(app, ["calibrate", str(recorded), *args, "--reference", "euler:n=100"])
     assert res.exit_code == 2 and message in res.stderr, res.output
@@ -82,8 +125,29 @@ def test_calibrate_refuses_bad_requests(recorded, args, message):
 @pytest.mark.sim
 def test_fidelity_needs_recorded_chunks(checkpoint, tmp_path):
     out = tmp_path / "run"
-    assert CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--episodes", "1",
-                                    "--seeds", "0", "--max-steps", "8", "--out", str(out)]).exit_code == 0
+    assert (
+        CliRunner()
+        .invoke(
+            app,
+            [
+                "run",
+                "--policy",
+                str(checkpoint),
+                "--solver",
+                "euler:n=2",
+                "--episodes",
+                "1",
+                "--seeds",
+                "0",
+                "--max-steps",
+                "8",
+                "--out",
+                str(out),
+            ],
+        )
+        .exit_code
+        == 0
+    )
     res = CliRunner().invoke(app, ["fidelity", str(out)])
     assert res.exit_code == 2 and "record them with `probeflow-eval run --record-chunks`" in res.stderr
 
@@ -102,10 +166,25 @@ def test_fit_table_gives_low_similarity_more_steps():
 
 
 def _rec(solver, episode, success, seed=0):
-    return EpisodeRecord(suite="s", task="t", seed=seed, episode=episode, solver=solver, success=success, env_steps=1,
-                         chunks=1, nfe=float(make_solver(solver).n) if solver.startswith("euler") else 3.0, steps=1.0,
-                         calls=1.0, similarity=float("nan"), encoder_ms=1.0, solver_ms=1.0, total_ms=1.0, env_ms=1.0,
-                         wall_s=1.0)
+    return EpisodeRecord(
+        suite="s",
+        task="t",
+        seed=seed,
+        episode=episode,
+        solver=solver,
+        success=success,
+        env_steps=1,
+        chunks=1,
+        nfe=float(make_solver(solver).n) if solver.startswith("euler") else 3.0,
+        steps=1.0,
+        calls=1.0,
+        similarity=float("nan"),
+        encoder_ms=1.0,
+        solver_ms=1.0,
+        total_ms=1.0,
+        env_ms=1.0,
+        wall_s=1.0,
+    )
 
 
 def test_mcnemar_and_paired_counts():
@@ -119,8 +198,12 @@ def test_mcnemar_and_paired_counts():
 
 def test_baselines_and_the_verdict():
     spec = make_solver("probeflow").spec
-    records = ([_rec("euler:n=1", e, e < 20) for e in range(40)] + [_rec("euler:n=5", e, e < 34) for e in range(40)]
-               + [_rec("euler:n=50", e, e < 36) for e in range(40)] + [_rec(spec, e, e < 35) for e in range(40)])
+    records = (
+        [_rec("euler:n=1", e, e < 20) for e in range(40)]
+        + [_rec("euler:n=5", e, e < 34) for e in range(40)]
+        + [_rec("euler:n=50", e, e < 36) for e in range(40)]
+        + [_rec(spec, e, e < 35) for e in range(40)]
+    )
     summaries = summarize(records, labels={spec: "probeflow"})
     rows = {b.summary.label: b for b in baselines(summaries, records)}
     assert rows["probeflow"].cheapest_euler.label == "euler:n=5" and rows["probeflow"].euler_at_nfe.label == "euler:n=1"
@@ -157,12 +240,16 @@ def test_spearman():
 
 @pytest.mark.sim
 def test_report_puts_offline_error_next_to_closed_loop_success(recorded, tmp_path):
-    res = CliRunner().invoke(app, ["fidelity", str(recorded), "--reference", "euler:n=64", "--out", str(tmp_path / "f.md")])
+    res = CliRunner().invoke(
+        app, ["fidelity", str(recorded), "--reference", "euler:n=64", "--out", str(tmp_path / "f.md")]
+    )
     assert res.exit_code == 0, res.output
     data = json.loads((tmp_path / "f.json").read_text())  # strict JSON, the rows keyed by canonical spec
     assert {r["spec"] for r in data["rows"]} == {make_solver("probeflow:epsilon=1e-06,n_max=20").spec, "euler:n=2"}
-    res = CliRunner().invoke(app, ["report", "markdown", str(recorded), "--out", str(tmp_path / "r.md"),
-                                   "--fidelity", str(tmp_path / "f.json")])
+    res = CliRunner().invoke(
+        app,
+        ["report", "markdown", str(recorded), "--out", str(tmp_path / "r.md"), "--fidelity", str(tmp_path / "f.json")],
+    )
     assert res.exit_code == 0, res.output
     text = (tmp_path / "r.md").read_text()
     assert "## Offline chunk error against closed-loop success" in text and "Spearman's rank correlation" in text
@@ -173,8 +260,10 @@ def test_chunk_files_keep_text_entries_per_chunk(tmp_path):
     from probeflow_eval.run.chunks import read_chunks, write_chunks
 
     rec = dataclasses.replace(_rec("euler:n=2", 0, True), chunks=3)  # the record counts the file's 3 chunks
-    inputs = [{"obs": {"state": torch.full((1, 3), float(i)), "task": [f"put it there {i}"]}, "x0": torch.zeros(1, 2, 2)}
-              for i in range(3)]
+    inputs = [
+        {"obs": {"state": torch.full((1, 3), float(i)), "task": [f"put it there {i}"]}, "x0": torch.zeros(1, 2, 2)}
+        for i in range(3)
+    ]
     write_chunks(tmp_path, rec.key(), inputs)
     chunks = read_chunks(tmp_path, [rec])
     assert chunks.obs["state"][:, 0].tolist() == [0.0, 1.0, 2.0]

@@ -24,13 +24,40 @@ from probeflow_eval.cli import app
 
 pytestmark = pytest.mark.sim
 CLI = [sys.executable, "-m", "probeflow_eval.cli"]
-OUTCOME = ("task", "seed", "episode", "solver", "success", "env_steps", "chunks", "chunk_nfe", "chunk_steps",
-           "chunk_similarity", "failure")
+OUTCOME = (
+    "task",
+    "seed",
+    "episode",
+    "solver",
+    "success",
+    "env_steps",
+    "chunks",
+    "chunk_nfe",
+    "chunk_steps",
+    "chunk_similarity",
+    "failure",
+)
 
 
 def run_args(policy, out, *extra, episodes=2, seeds="0"):
-    return ["run", "--policy", str(policy), "--solver", "euler:n=2", "--solver", "probeflow", "--episodes", str(episodes),
-            "--seeds", seeds, "--max-steps", "20", "--out", str(out), *extra]
+    return [
+        "run",
+        "--policy",
+        str(policy),
+        "--solver",
+        "euler:n=2",
+        "--solver",
+        "probeflow",
+        "--episodes",
+        str(episodes),
+        "--seeds",
+        seeds,
+        "--max-steps",
+        "20",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def invoke(args):
@@ -63,8 +90,13 @@ def finished(checkpoint, tmp_path):
 # ------------------------------------------------------------------ 1. machine faults are not outcomes
 def test_a_broken_renderer_is_refused_before_anything_is_written(checkpoint, tmp_path):
     out = tmp_path / "x"
-    proc = subprocess.run([*CLI, *run_args(checkpoint, out, "--workers", "2")], capture_output=True, text=True,
-                          env={**os.environ, "MUJOCO_GL": "bogus"}, timeout=300)
+    proc = subprocess.run(
+        [*CLI, *run_args(checkpoint, out, "--workers", "2")],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "MUJOCO_GL": "bogus"},
+        timeout=300,
+    )
     assert proc.returncode == 2, proc.stderr
     assert "preflight" in proc.stderr and "MUJOCO_GL" in proc.stderr and "Traceback" not in proc.stderr
     assert not out.exists()  # before: 0.0 % success, exit 0, and a resume that reran nothing
@@ -91,9 +123,14 @@ def test_error_records_are_in_no_rate_exit_1_and_are_rerun_on_resume(checkpoint,
     path = finished / "episodes.jsonl"
     lines = path.read_text().splitlines()
     victim = json.loads(lines[0])
-    error = EpisodeRecord.errored(suite=victim["suite"], task=victim["task"], seed=victim["seed"],
-                                  episode=victim["episode"], solver=victim["solver"],
-                                  error="OSError: [Errno 28] No space left on device")
+    error = EpisodeRecord.errored(
+        suite=victim["suite"],
+        task=victim["task"],
+        seed=victim["seed"],
+        episode=victim["episode"],
+        solver=victim["solver"],
+        error="OSError: [Errno 28] No space left on device",
+    )
     from probeflow_eval._json import dumps
 
     path.write_text("\n".join([dumps(error.to_json()), *lines[1:]]) + "\n")
@@ -162,7 +199,10 @@ def test_the_safe_writer_never_writes_through_a_link_or_leaves_a_temp_file(tmp_p
     for write in (lambda: write_text(tmp_path / "out.json", "x"), lambda: open_append(tmp_path / "out.json")):
         with pytest.raises(OutputError, match="symbolic link"):
             write()
-    assert victim.read_text() == "precious\n" and sorted(p.name for p in tmp_path.iterdir()) == ["out.json", "victim.txt"]
+    assert victim.read_text() == "precious\n" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "out.json",
+        "victim.txt",
+    ]
 
 
 # ------------------------------------------------------------------ 4. the checkpoint behind a run is pinned
@@ -173,8 +213,27 @@ def test_resume_refuses_a_checkpoint_retrained_in_place(checkpoint, tmp_path):
     assert invoke(run_args(ck, out, episodes=1)).exit_code == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["policy_pin"]["location"] == str(ck.resolve()) and len(manifest["policy_pin"]["sha256"]) == 64
-    res = invoke(["train", "--data", checkpoint.parent / "demos", "--out", ck, "--steps", "20", "--batch-size", "32",
-                  "--width", "32", "--blocks", "1", "--seed", "7", "--no-progress", "--overwrite"])
+    res = invoke(
+        [
+            "train",
+            "--data",
+            checkpoint.parent / "demos",
+            "--out",
+            ck,
+            "--steps",
+            "20",
+            "--batch-size",
+            "32",
+            "--width",
+            "32",
+            "--blocks",
+            "1",
+            "--seed",
+            "7",
+            "--no-progress",
+            "--overwrite",
+        ]
+    )
     assert res.exit_code == 0, res.output
     res = invoke(run_args(ck, out, episodes=1))  # before: resumed, mixing two sets of weights in one table
     assert res.exit_code == 2 and "changed since" in one_error_line(res)
@@ -200,14 +259,17 @@ def test_a_relative_policy_is_pinned_to_where_it_was(checkpoint, tmp_path, monke
 
 
 # ------------------------------------------------------------------ 6-7. strict readers
-@pytest.mark.parametrize("field, value, why", [
-    ("success", "false", "success must be true or false"),
-    ("solver", "euler:n=9", "solver 'euler:n=9' is not in the run's config"),
-    ("seed", 7, "seed 7 is not in the run's config"),
-    ("episode", 5, "episode 5 is outside its 0..1"),
-    ("task", "push-v3", "task 'push-v3' is not in the run's config"),
-    ("chunk_nfe", [2], "chunk_nfe has 1 entries"),
-])
+@pytest.mark.parametrize(
+    "field, value, why",
+    [
+        ("success", "false", "success must be true or false"),
+        ("solver", "euler:n=9", "solver 'euler:n=9' is not in the run's config"),
+        ("seed", 7, "seed 7 is not in the run's config"),
+        ("episode", 5, "episode 5 is outside its 0..1"),
+        ("task", "push-v3", "task 'push-v3' is not in the run's config"),
+        ("chunk_nfe", [2], "chunk_nfe has 1 entries"),
+    ],
+)
 def test_a_record_that_is_not_of_this_run_is_damaged_named_and_rerun(checkpoint, finished, field, value, why):
     from probeflow_eval.run.rundir import read_run
 
@@ -225,12 +287,15 @@ def test_a_record_that_is_not_of_this_run_is_damaged_named_and_rerun(checkpoint,
     assert rejected[0]["line"] == 1 and why in rejected[0]["reason"]
 
 
-@pytest.mark.parametrize("manifest, message", [
-    ([1, 2], "expected a JSON object, got list"),
-    ({"format": "probeflow-run", "version": 2}, "its 'config' must be an object"),
-    ({"format": "probeflow-run", "version": True, "config": {"solvers": ["euler"]}}, "version True"),
-    ({"format": "probeflow-run", "version": 3, "config": {"solvers": ["euler"]}}, "versions 1 to 2"),
-])
+@pytest.mark.parametrize(
+    "manifest, message",
+    [
+        ([1, 2], "expected a JSON object, got list"),
+        ({"format": "probeflow-run", "version": 2}, "its 'config' must be an object"),
+        ({"format": "probeflow-run", "version": True, "config": {"solvers": ["euler"]}}, "version True"),
+        ({"format": "probeflow-run", "version": 3, "config": {"solvers": ["euler"]}}, "versions 1 to 2"),
+    ],
+)
 def test_a_bad_manifest_is_named_in_one_line(finished, tmp_path, manifest, message):
     (finished / "manifest.json").write_text(json.dumps(manifest))
     res = invoke(["report", "markdown", finished, "--out", tmp_path / "r.md"])
@@ -272,8 +337,23 @@ def test_a_stop_request_cancels_a_solve_between_velocity_calls(checkpoint):
 
 def test_sigterm_during_long_solves_stops_the_run_in_seconds(checkpoint, tmp_path):
     out = tmp_path / "run"
-    args = ["run", "--policy", str(checkpoint), "--solver", "euler:n=1000", "--solver", "rk45:rtol=1e-7,atol=1e-9",
-            "--episodes", "20", "--seeds", "0", "--max-steps", "500", "--out", str(out)]
+    args = [
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--solver",
+        "euler:n=1000",
+        "--solver",
+        "rk45:rtol=1e-7,atol=1e-9",
+        "--episodes",
+        "20",
+        "--seeds",
+        "0",
+        "--max-steps",
+        "500",
+        "--out",
+        str(out),
+    ]
     proc = subprocess.Popen([*CLI, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.time() + 120
     while not (out / "manifest.json").exists() and time.time() < deadline:

@@ -22,14 +22,35 @@ EXIT_DEADLINE_S = 30  # a hang, not a speed goal: the measured times are in the 
 
 
 def run_args(checkpoint, out, *extra, episodes=12):
-    return ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--tasks", "reach-v3", "--episodes", str(episodes),
-            "--seeds", "0,1", "--max-steps", "60", "--out", str(out), *extra]
+    return [
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--solver",
+        "euler:n=2",
+        "--tasks",
+        "reach-v3",
+        "--episodes",
+        str(episodes),
+        "--seeds",
+        "0,1",
+        "--max-steps",
+        "60",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def start(args):
     """The CLI in its own session and process group, as a terminal would run it."""
-    return subprocess.Popen([sys.executable, "-m", "probeflow_eval.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True, env={**os.environ, "MUJOCO_GL": "egl"})
+    return subprocess.Popen(
+        [sys.executable, "-m", "probeflow_eval.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+    )
 
 
 def wait_for_records(out: Path, proc, n: int = 1, timeout: float = 120) -> None:
@@ -77,8 +98,9 @@ def gone(pids: set[int], timeout: float = 10) -> set[int]:
 
 def episodes(out: Path) -> list[tuple]:
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    return sorted((r["task"], r["seed"], r["episode"], r["solver"], r["success"], r["env_steps"], r["chunk_nfe"])
-                  for r in rows)
+    return sorted(
+        (r["task"], r["seed"], r["episode"], r["solver"], r["success"], r["env_steps"], r["chunk_nfe"]) for r in rows
+    )
 
 
 @pytest.fixture(scope="module")
@@ -111,15 +133,17 @@ def interrupt_and_resume(checkpoint, tmp_path, send, expected_code, *extra):
 
 @pytest.mark.slow
 def test_ctrl_c_to_the_group_stops_a_two_worker_run_and_resuming_completes_it(checkpoint, tmp_path, uninterrupted):
-    _, resumed = interrupt_and_resume(checkpoint, tmp_path, lambda p: os.killpg(p.pid, signal.SIGINT), 130,
-                                      "--workers", "2")
+    _, resumed = interrupt_and_resume(
+        checkpoint, tmp_path, lambda p: os.killpg(p.pid, signal.SIGINT), 130, "--workers", "2"
+    )
     assert resumed == uninterrupted
 
 
 @pytest.mark.slow
 def test_sigterm_to_the_main_process_leaves_no_worker(checkpoint, tmp_path, uninterrupted):
-    _, resumed = interrupt_and_resume(checkpoint, tmp_path, lambda p: p.send_signal(signal.SIGTERM), 143,
-                                      "--workers", "2")
+    _, resumed = interrupt_and_resume(
+        checkpoint, tmp_path, lambda p: p.send_signal(signal.SIGTERM), 143, "--workers", "2"
+    )
     assert resumed == uninterrupted
 
 
@@ -147,16 +171,18 @@ def test_a_second_ctrl_c_exits_at_once(checkpoint, tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_stops_a_ray_run(checkpoint, tmp_path, uninterrupted):
     pytest.importorskip("ray")
-    _, resumed = interrupt_and_resume(checkpoint, tmp_path, lambda p: os.killpg(p.pid, signal.SIGINT), 130,
-                                      "--backend", "ray", "--workers", "2")
+    _, resumed = interrupt_and_resume(
+        checkpoint, tmp_path, lambda p: os.killpg(p.pid, signal.SIGINT), 130, "--backend", "ray", "--workers", "2"
+    )
     assert resumed == uninterrupted
 
 
 @pytest.mark.slow
 def test_sigterm_stops_a_ray_run(checkpoint, tmp_path, uninterrupted):
     pytest.importorskip("ray")  # ray.init installs its own SIGTERM handler (exit 1): ours must win
-    _, resumed = interrupt_and_resume(checkpoint, tmp_path, lambda p: p.send_signal(signal.SIGTERM), 143,
-                                      "--backend", "ray", "--workers", "2")
+    _, resumed = interrupt_and_resume(
+        checkpoint, tmp_path, lambda p: p.send_signal(signal.SIGTERM), 143, "--backend", "ray", "--workers", "2"
+    )
     assert resumed == uninterrupted
 
 

@@ -12,8 +12,10 @@ from probeflow_eval.envs import MissingDependencyError
 from probeflow_eval.policies import describe_policy
 from probeflow_eval.policies.sources import split_spec
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("lerobot") is not None,
-                                reason="lerobot is installed: tests/lerobot covers the source there")
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("lerobot") is not None,
+    reason="lerobot is installed: tests/lerobot covers the source there",
+)
 
 
 def test_lerobot_specs_name_the_lerobot_source_and_keep_the_rest():
@@ -26,8 +28,20 @@ def test_lerobot_specs_name_the_lerobot_source_and_keep_the_rest():
 def test_without_lerobot_the_error_says_how_to_install_it(tmp_path):
     with pytest.raises(MissingDependencyError, match="make lerobot"):
         describe_policy("lerobot:lerobot/smolvla_libero")
-    res = CliRunner().invoke(app, ["run", "--suite", "libero_object", "--policy", "lerobot:lerobot/smolvla_libero",
-                                   "--solver", "euler:n=10", "--out", str(tmp_path / "run")])
+    res = CliRunner().invoke(
+        app,
+        [
+            "run",
+            "--suite",
+            "libero_object",
+            "--policy",
+            "lerobot:lerobot/smolvla_libero",
+            "--solver",
+            "euler:n=10",
+            "--out",
+            str(tmp_path / "run"),
+        ],
+    )
     assert res.exit_code == 2, res.output
     lines = [line for line in res.output.splitlines() if line.strip()]
     assert len(lines) == 1 and "install it with `make lerobot`" in lines[0], res.output

@@ -22,8 +22,25 @@ FAST = ["--reference", "euler:n=4"]  # a cheap reference: these tests are about 
 @pytest.fixture(scope="module")
 def recorded_run(checkpoint, tmp_path_factory):
     out = tmp_path_factory.mktemp("integrity") / "run"
-    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--episodes", "2",
-                                   "--seeds", "0,1", "--max-steps", "16", "--record-chunks", "--out", str(out)])
+    res = CliRunner().invoke(
+        app,
+        [
+            "run",
+            "--policy",
+            str(checkpoint),
+            "--solver",
+            "euler:n=2",
+            "--episodes",
+            "2",
+            "--seeds",
+            "0,1",
+            "--max-steps",
+            "16",
+            "--record-chunks",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     return out
 
@@ -57,8 +74,10 @@ def invoke(*args):
     return CliRunner().invoke(app, [str(a) for a in args])
 
 
-COMMANDS = {"fidelity": ["fidelity", "--solver", "euler:n=1", *FAST],
-            "calibrate": ["calibrate", "--family", "euler", "--tolerance", "0.5", *FAST]}
+COMMANDS = {
+    "fidelity": ["fidelity", "--solver", "euler:n=1", *FAST],
+    "calibrate": ["calibrate", "--family", "euler", "--tolerance", "0.5", *FAST],
+}
 
 
 def _rewrite(path, change):
@@ -170,9 +189,19 @@ def test_write_chunks_goes_through_the_safe_writer(tmp_path):
         write_chunks(tmp_path, linked, inputs)
     assert path.is_symlink() and victim.read_text() == "untouched"
     write_chunks(tmp_path, ("s", "t", 0, 0, "euler:n=2"), inputs)
-    rec = EpisodeRecord(suite="s", task="t", seed=0, episode=0, solver="euler:n=2", success=True, env_steps=1,
-                        chunks=1, **dict.fromkeys(["nfe", "steps", "calls", "similarity", "encoder_ms", "solver_ms",
-                                                   "total_ms", "env_ms", "wall_s"], 1.0))
+    rec = EpisodeRecord(
+        suite="s",
+        task="t",
+        seed=0,
+        episode=0,
+        solver="euler:n=2",
+        success=True,
+        env_steps=1,
+        chunks=1,
+        **dict.fromkeys(
+            ["nfe", "steps", "calls", "similarity", "encoder_ms", "solver_ms", "total_ms", "env_ms", "wall_s"], 1.0
+        ),
+    )
     assert len(read_chunks(tmp_path, [rec])) == 1  # what it wrote reads back
     assert not list(path.parent.glob("*.tmp"))
 
@@ -194,32 +223,44 @@ def no_replay(monkeypatch):
     monkeypatch.setattr(probeflow_eval.policies, "load_policy", forbidden)
 
 
-@pytest.mark.parametrize("args,says", [
-    (["--family", "bogus", "--tolerance", "0.1"], "unknown calibration family 'bogus'"),
-    (["--family", "probeflow", "--base", "bogus", "--tolerance", "0.1"], "bogus"),
-    (["--family", "probeflow", "--base", "euler:n=3", "--tolerance", "0.1"], "--base must be a probeflow spec"),
-    (["--family", "probeflow", "--base", "probeflow:epsilon=0.1", "--tolerance", "0.1"], "must not set epsilon"),
-    (["--family", "probeflow", "--base", "probeflow:n_max=zero", "--tolerance", "0.1"], "n_max"),
-    (["--family", "euler", "--base", "probeflow", "--tolerance", "0.1"], "--base applies to the probeflow family"),
-    (["--family", "euler", "--tolerance", "0.1", "--reference", "nope"], "nope"),
-    (["--family", "euler", "--tolerance", "0.1", "--fit-seeds", "0,0"], "--fit-seeds names seed(s) 0 more than once"),
-    (["--family", "euler", "--tolerance", "0.1", "--test-seeds", "7"], "no recorded chunks for seed(s) 7"),
-])
+@pytest.mark.parametrize(
+    "args,says",
+    [
+        (["--family", "bogus", "--tolerance", "0.1"], "unknown calibration family 'bogus'"),
+        (["--family", "probeflow", "--base", "bogus", "--tolerance", "0.1"], "bogus"),
+        (["--family", "probeflow", "--base", "euler:n=3", "--tolerance", "0.1"], "--base must be a probeflow spec"),
+        (["--family", "probeflow", "--base", "probeflow:epsilon=0.1", "--tolerance", "0.1"], "must not set epsilon"),
+        (["--family", "probeflow", "--base", "probeflow:n_max=zero", "--tolerance", "0.1"], "n_max"),
+        (["--family", "euler", "--base", "probeflow", "--tolerance", "0.1"], "--base applies to the probeflow family"),
+        (["--family", "euler", "--tolerance", "0.1", "--reference", "nope"], "nope"),
+        (
+            ["--family", "euler", "--tolerance", "0.1", "--fit-seeds", "0,0"],
+            "--fit-seeds names seed(s) 0 more than once",
+        ),
+        (["--family", "euler", "--tolerance", "0.1", "--test-seeds", "7"], "no recorded chunks for seed(s) 7"),
+    ],
+)
 def test_calibrate_refuses_a_bad_request_before_the_replay(run, no_replay, args, says):
     before = snapshot(run)
     refused(invoke("calibrate", run, *args), says)
     assert snapshot(run) == before
 
 
-@pytest.mark.parametrize("args,says", [
-    (["--max-chunks", "0"], "--max-chunks must be >= 1, got 0"),
-    (["--solver", "euler:n=10", "--solver", "euler: n = 010"], "are the same solver (euler:n=10)"),
-    (["--solver", "probeflow", "--solver", "probeflow:epsilon=8e-3"], "are the same solver (probeflow:epsilon=0.008"),
-    (["--seeds", "1,1"], "--seeds names seed(s) 1 more than once"),
-    (["--seeds", "0,7"], "no recorded chunks for seed(s) 7; "),
-    (["--reference", "nope"], "nope"),
-    (["--recorded-under", "euler:n=3"], "recorded chunks under: euler:n=2"),
-])
+@pytest.mark.parametrize(
+    "args,says",
+    [
+        (["--max-chunks", "0"], "--max-chunks must be >= 1, got 0"),
+        (["--solver", "euler:n=10", "--solver", "euler: n = 010"], "are the same solver (euler:n=10)"),
+        (
+            ["--solver", "probeflow", "--solver", "probeflow:epsilon=8e-3"],
+            "are the same solver (probeflow:epsilon=0.008",
+        ),
+        (["--seeds", "1,1"], "--seeds names seed(s) 1 more than once"),
+        (["--seeds", "0,7"], "no recorded chunks for seed(s) 7; "),
+        (["--reference", "nope"], "nope"),
+        (["--recorded-under", "euler:n=3"], "recorded chunks under: euler:n=2"),
+    ],
+)
 def test_fidelity_refuses_a_bad_request_before_the_replay(run, tmp_path, no_replay, args, says):
     line = refused(invoke("fidelity", run, *args, "--out", tmp_path / "f.md"), says)
     if "seed(s) 7" in says:

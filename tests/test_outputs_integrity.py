@@ -24,8 +24,21 @@ from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.solvers import make_solver
 
 EULER, PROBEFLOW = "euler:n=2", make_solver("probeflow").spec
-TRAIN = ["--steps", "5", "--batch-size", "8", "--width", "16", "--blocks", "1", "--horizon", "4",
-         "--n-action-steps", "2", "--no-progress"]
+TRAIN = [
+    "--steps",
+    "5",
+    "--batch-size",
+    "8",
+    "--width",
+    "16",
+    "--blocks",
+    "1",
+    "--horizon",
+    "4",
+    "--n-action-steps",
+    "2",
+    "--no-progress",
+]
 
 
 # ---------------------------------------------------------------- inputs
@@ -36,11 +49,18 @@ def dataset(tmp_path_factory) -> Path:
     rng = np.random.default_rng(0)
     for task in ("push-v3", "reach-v3"):
         n, length = 4, 10
-        write_task_demos(root, TaskDemos(
-            task=task, state=rng.normal(size=(n * length, 3)).astype(np.float32),
-            action=rng.normal(size=(n * length, 1)).astype(np.float32),
-            episode_ends=np.arange(1, n + 1, dtype=np.int64) * length, success=np.array([True] * n),
-            mode=np.zeros(n, dtype=np.int64), seed=np.arange(n, dtype=np.int64)))
+        write_task_demos(
+            root,
+            TaskDemos(
+                task=task,
+                state=rng.normal(size=(n * length, 3)).astype(np.float32),
+                action=rng.normal(size=(n * length, 1)).astype(np.float32),
+                episode_ends=np.arange(1, n + 1, dtype=np.int64) * length,
+                success=np.array([True] * n),
+                mode=np.zeros(n, dtype=np.int64),
+                seed=np.arange(n, dtype=np.int64),
+            ),
+        )
     write_meta(root, {"suite": "toy", "tasks": ["push-v3", "reach-v3"], "state_dim": 3, "action_dim": 1})
     return root
 
@@ -56,10 +76,28 @@ def checkpoint(dataset, tmp_path_factory) -> Path:
 def _record(solver: str, seed: int, episode: int, success: bool) -> dict:
     probed = solver == PROBEFLOW
     return EpisodeRecord(
-        suite="metaworld_mt50", task="reach-v3", seed=seed, episode=episode, solver=solver, success=success,
-        env_steps=9, chunks=2, nfe=2.0, steps=2.0, calls=2.0, similarity=0.99 if probed else float("nan"),
-        encoder_ms=1.0, solver_ms=1.0, total_ms=2.0, env_ms=0.1, wall_s=0.1, chunk_nfe=(2, 2), chunk_steps=(2, 2),
-        chunk_calls=(2, 2), chunk_similarity=(0.99, 0.98) if probed else ()).to_json()
+        suite="metaworld_mt50",
+        task="reach-v3",
+        seed=seed,
+        episode=episode,
+        solver=solver,
+        success=success,
+        env_steps=9,
+        chunks=2,
+        nfe=2.0,
+        steps=2.0,
+        calls=2.0,
+        similarity=0.99 if probed else float("nan"),
+        encoder_ms=1.0,
+        solver_ms=1.0,
+        total_ms=2.0,
+        env_ms=0.1,
+        wall_s=0.1,
+        chunk_nfe=(2, 2),
+        chunk_steps=(2, 2),
+        chunk_calls=(2, 2),
+        chunk_similarity=(0.99, 0.98) if probed else (),
+    ).to_json()
 
 
 @pytest.fixture
@@ -67,11 +105,20 @@ def run(tmp_path) -> Path:
     """A finished run directory of two solvers (one with a probe, so the report draws three figures)."""
     run = tmp_path / "run"
     run.mkdir()
-    (run / "manifest.json").write_text(json.dumps({
-        "config": {"suite": "metaworld_mt50", "policy": "p", "solvers": [EULER, "probeflow"]},
-        "command": "probeflow-eval run", "versions": {}, "hardware": {}, "torch_threads": 1}))
-    lines = [_record(s, seed, e, success=(seed + e) % 2 == 0) for s in (EULER, PROBEFLOW) for seed in (0, 1)
-             for e in (0, 1)]
+    (run / "manifest.json").write_text(
+        json.dumps(
+            {
+                "config": {"suite": "metaworld_mt50", "policy": "p", "solvers": [EULER, "probeflow"]},
+                "command": "probeflow-eval run",
+                "versions": {},
+                "hardware": {},
+                "torch_threads": 1,
+            }
+        )
+    )
+    lines = [
+        _record(s, seed, e, success=(seed + e) % 2 == 0) for s in (EULER, PROBEFLOW) for seed in (0, 1) for e in (0, 1)
+    ]
     (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
     (run / "summary.json").write_text("{}\n")
     return run
@@ -152,12 +199,19 @@ def export(checkpoint, out, *extra) -> list[str]:
 
 
 # ---------------------------------------------------------------- 1. every input checked before any output
-@pytest.mark.parametrize("content", [
-    None, "not json", "[]", '{"reference": "euler:n=200", "chunks": 8}',
-    '{"reference": "euler:n=200", "chunks": 8, "rows": [{"spec": "euler:n=2", "error_mean": 0.1}]}',
-    '{"reference": "euler:n=200", "chunks": 8, "rows": [{"spec": "rk4", "error_mean": "x", "error_p95": 1}]}',
-    '{"reference": "euler:n=200", "rows": [{"spec": "euler:n=2", "error_mean": 0.1, "error_p95": 0.2}]}',
-], ids=["missing", "not-json", "not-object", "no-rows", "row-without-p95", "unused-row-not-a-number", "no-chunks"])
+@pytest.mark.parametrize(
+    "content",
+    [
+        None,
+        "not json",
+        "[]",
+        '{"reference": "euler:n=200", "chunks": 8}',
+        '{"reference": "euler:n=200", "chunks": 8, "rows": [{"spec": "euler:n=2", "error_mean": 0.1}]}',
+        '{"reference": "euler:n=200", "chunks": 8, "rows": [{"spec": "rk4", "error_mean": "x", "error_p95": 1}]}',
+        '{"reference": "euler:n=200", "rows": [{"spec": "euler:n=2", "error_mean": 0.1, "error_p95": 0.2}]}',
+    ],
+    ids=["missing", "not-json", "not-object", "no-rows", "row-without-p95", "unused-row-not-a-number", "no-chunks"],
+)
 def test_report_with_a_bad_fidelity_file_writes_nothing(run, tmp_path, content):
     bad = tmp_path / "bad.json"
     if content is not None:
@@ -186,8 +240,9 @@ def test_report_refuses_an_existing_report_or_figure_unless_overwrite(run, fidel
     assert (tmp_path / "r_pareto.png").read_bytes().startswith(b"\x89PNG") and not leftovers(tmp_path)
 
 
-@pytest.mark.parametrize("target", ["run/manifest.json", "run/episodes.jsonl", "run/summary.json", "run/new.md",
-                                    "fidelity.json", "run"])
+@pytest.mark.parametrize(
+    "target", ["run/manifest.json", "run/episodes.jsonl", "run/summary.json", "run/new.md", "fidelity.json", "run"]
+)
 def test_report_never_writes_over_or_into_its_inputs(run, fidelity, tmp_path, target, no_work):
     before = snapshot(tmp_path)
     refused(invoke(*report(run, tmp_path / target, "--fidelity", fidelity, "--overwrite")), 2)
@@ -245,13 +300,19 @@ def test_a_symlinked_output_is_refused_and_its_target_unchanged(run, dataset, ch
     link = tmp_path / "link"
     if command in ("report", "experts"):
         link.symlink_to(victim / "keep.txt")
-        args = report(run, link, "--overwrite") if command == "report" else ["report", "experts", dataset,
-                                                                              "--out", link, "--overwrite"]
+        args = (
+            report(run, link, "--overwrite")
+            if command == "report"
+            else ["report", "experts", dataset, "--out", link, "--overwrite"]
+        )
     else:  # a checkpoint directory whose config.json is a link to someone else's file
         link.mkdir()
         (link / "config.json").symlink_to(victim / "keep.txt")
-        args = (export(checkpoint, link, "--overwrite") if command == "export"
-                else ["train", "--data", dataset, "--out", link, "--overwrite", *TRAIN])
+        args = (
+            export(checkpoint, link, "--overwrite")
+            if command == "export"
+            else ["train", "--data", dataset, "--out", link, "--overwrite", *TRAIN]
+        )
     refused(invoke(*args), 2, "symbolic link")
     assert snapshot(victim) == {"keep.txt": b"precious\n"} and not leftovers(tmp_path)
     assert not list(tmp_path.glob("*.png")) and not (link.is_dir() and (link / "model.safetensors").exists())
@@ -285,8 +346,9 @@ def test_a_read_only_output_is_refused_before_the_work(run, dataset, checkpoint,
 
 
 @pytest.mark.parametrize("command", ["report", "experts", "export", "train"])
-def test_a_file_in_the_way_is_refused_before_the_work_and_a_missing_parent_is_made(run, dataset, checkpoint,
-                                                                                    tmp_path, command, monkeypatch):
+def test_a_file_in_the_way_is_refused_before_the_work_and_a_missing_parent_is_made(
+    run, dataset, checkpoint, tmp_path, command, monkeypatch
+):
     blocker = tmp_path / "blocker"
     blocker.write_text("a file, not a directory\n")
     before = snapshot(tmp_path)
@@ -314,8 +376,9 @@ ROOM = {"report": 40_960, "export": 16_384, "train": 24_576}
 
 @pytest.mark.parametrize("half", [False, True], ids=["nothing-fits", "first-file-fits"])
 @pytest.mark.parametrize("command", ["report", "export", "train"])
-def test_a_full_disk_is_one_line_exit_1_no_temporary_file_and_older_files_kept(run, dataset, checkpoint, tmp_path,
-                                                                              command, half):
+def test_a_full_disk_is_one_line_exit_1_no_temporary_file_and_older_files_kept(
+    run, dataset, checkpoint, tmp_path, command, half
+):
     with mounted(tmp_path / "full", "size=128k") as full:
         (full / "older.txt").write_text("kept\n")
         stat = os.statvfs(full)

@@ -53,7 +53,9 @@ def _task_demos(task: str, episodes: int, rng: np.random.Generator) -> TaskDemos
     for e in range(episodes):
         mode = e % 2
         states.append(rng.normal(size=(EP_LEN, STATE_DIM)).astype(np.float32) * [1.0, 3.0, 0.0] + [0, 5, 2])
-        actions.append(np.full((EP_LEN, ACTION_DIM), 0.7 if mode else -0.7, np.float32) + rng.normal(scale=0.02, size=(EP_LEN, 1)))
+        actions.append(
+            np.full((EP_LEN, ACTION_DIM), 0.7 if mode else -0.7, np.float32) + rng.normal(scale=0.02, size=(EP_LEN, 1))
+        )
         modes.append(mode)
     states.append(np.zeros((EP_LEN, STATE_DIM), np.float32))
     actions.append(np.full((EP_LEN, ACTION_DIM), 5.0, np.float32))
@@ -81,7 +83,9 @@ def dataset(tmp_path_factory):
 
 
 def tiny(**overrides) -> TrainConfig:
-    base = dict(horizon=4, n_action_steps=2, width=32, blocks=1, steps=20, batch_size=32, warmup_steps=2, progress=False)
+    base = dict(
+        horizon=4, n_action_steps=2, width=32, blocks=1, steps=20, batch_size=32, warmup_steps=2, progress=False
+    )
     return TrainConfig(**{**base, **overrides})
 
 
@@ -177,7 +181,10 @@ def test_image_encoder_uses_pixels():
     policy = FlowPolicy(model, "euler:n=2")
     policy.warmup()
     assert policy.chunk_stats == []
-    assert policy.predict_chunk({"state": np.zeros(STATE_DIM), "pixels": np.zeros((16, 16, 3), np.uint8)}).shape == (4, 2)
+    assert policy.predict_chunk({"state": np.zeros(STATE_DIM), "pixels": np.zeros((16, 16, 3), np.uint8)}).shape == (
+        4,
+        2,
+    )
 
 
 def test_model_config_rejects_mismatched_cond_dims():
@@ -223,7 +230,12 @@ def test_plain_objects_satisfying_the_protocol_are_wrapped_and_others_refused():
 
 def test_normalizer_sits_at_the_policy_edges():
     """The model sees the standardised state and works in [-1, 1]; the caller gets action units."""
-    norm = Normalizer(torch.tensor([1.0, 2.0, 3.0]), torch.tensor([2.0, 2.0, 2.0]), torch.tensor([10.0, -1.0]), torch.tensor([20.0, 1.0]))
+    norm = Normalizer(
+        torch.tensor([1.0, 2.0, 3.0]),
+        torch.tensor([2.0, 2.0, 2.0]),
+        torch.tensor([10.0, -1.0]),
+        torch.tensor([20.0, 1.0]),
+    )
     model = RecordingModel()
     seen = []
     encode = model.encode
@@ -358,8 +370,15 @@ def test_examples_pad_chunks_with_the_episodes_last_action(tmp_path):
     from probeflow_eval.policies.train import Examples, collect_examples
 
     steps = np.array([0, 1, 2, 10, 11, 12, 13, 99], np.float32)[:, None]
-    demos = TaskDemos("t", np.zeros((8, 2), np.float32), steps, np.array([3, 7, 8]), np.array([True, True, False]),
-                      np.zeros(3, np.int64), np.zeros(3, np.int64))
+    demos = TaskDemos(
+        "t",
+        np.zeros((8, 2), np.float32),
+        steps,
+        np.array([3, 7, 8]),
+        np.array([True, True, False]),
+        np.zeros(3, np.int64),
+        np.zeros(3, np.int64),
+    )
     write_task_demos(tmp_path, demos)
     write_meta(tmp_path, {"tasks": ["t"], "state_dim": 2, "action_dim": 1})
     states, actions, last, index, episodes = collect_examples(load_dataset(tmp_path), ("t",))
@@ -448,7 +467,9 @@ def test_checkpoint_round_trip_gives_identical_actions(dataset, tmp_path):
     for p in model.parameters():
         p.data.normal_(0, 0.2)
     norm = Normalizer.fit(torch.randn(50, STATE_DIM), torch.rand(50, ACTION_DIM) * 2)
-    path = save_policy(model, norm, PolicyConfig(model=model.config, tasks=("reach-v3",), n_action_steps=3), tmp_path / "p")
+    path = save_policy(
+        model, norm, PolicyConfig(model=model.config, tasks=("reach-v3",), n_action_steps=3), tmp_path / "p"
+    )
     before = FlowPolicy(model, "probeflow", normalizer=norm, n_action_steps=3, tasks=("reach-v3",))
     after = load_policy(path, solver="probeflow")
     assert after.n_action_steps == 3 and after.tasks == ("reach-v3",)
@@ -491,9 +512,31 @@ def test_bundled_policies_load_by_name_and_bad_checkpoints_fail_clearly(checkpoi
 # ---------------------------------------------------------------------- CLI
 def test_cli_train_writes_a_loadable_checkpoint(dataset, tmp_path):
     out = tmp_path / "cli_ckpt"
-    args = ["train", "--data", str(dataset), "--out", str(out), "--tasks", "reach-v3", "--steps", "5",
-            "--horizon", "4", "--n-action-steps", "2", "--width", "16", "--blocks", "1", "--batch-size", "16",
-            "--no-task-id", "--seed", "1", "--no-progress"]
+    args = [
+        "train",
+        "--data",
+        str(dataset),
+        "--out",
+        str(out),
+        "--tasks",
+        "reach-v3",
+        "--steps",
+        "5",
+        "--horizon",
+        "4",
+        "--n-action-steps",
+        "2",
+        "--width",
+        "16",
+        "--blocks",
+        "1",
+        "--batch-size",
+        "16",
+        "--no-task-id",
+        "--seed",
+        "1",
+        "--no-progress",
+    ]
     result = CliRunner().invoke(app, args, env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.output
     assert "saved" in result.output and "train loss" in result.output
@@ -512,7 +555,9 @@ def test_cli_train_writes_a_loadable_checkpoint(dataset, tmp_path):
     ],
 )
 def test_cli_train_bad_input_exits_2_with_one_line(dataset, tmp_path, extra, message):
-    result = CliRunner().invoke(app, ["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--no-progress", *extra])
+    result = CliRunner().invoke(
+        app, ["train", "--data", str(dataset), "--out", str(tmp_path / "o"), "--no-progress", *extra]
+    )
     assert result.exit_code == 2
     assert result.stderr.count("\n") == 1 and message in result.stderr and "Traceback" not in result.output
     assert not (tmp_path / "o").exists()

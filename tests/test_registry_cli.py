@@ -13,7 +13,9 @@ def test_registry_rejects_duplicates_and_suggests_names():
     reg.register("spanner")(1)
     with pytest.raises(ValueError, match="widget 'spanner' is already registered"):
         reg.register("spanner")(2)
-    with pytest.raises(ValueError, match=r"unknown widget 'spaner'; expected one of: spanner \(did you mean 'spanner'\?\)"):
+    with pytest.raises(
+        ValueError, match=r"unknown widget 'spaner'; expected one of: spanner \(did you mean 'spanner'\?\)"
+    ):
         reg.get("spaner")
     assert reg.get("spanner") == 1 and "spanner" in reg and len(reg) == 1
 

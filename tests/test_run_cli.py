@@ -11,14 +11,45 @@ from probeflow_eval.cli import app
 from probeflow_eval.solvers import make_solver
 
 pytestmark = pytest.mark.sim
-KEYS = {"suite", "task", "seed", "episode", "solver", "success", "env_steps", "nfe", "steps", "encoder_ms",
-        "solver_ms", "total_ms", "error", "calls", "chunk_calls"}
+KEYS = {
+    "suite",
+    "task",
+    "seed",
+    "episode",
+    "solver",
+    "success",
+    "env_steps",
+    "nfe",
+    "steps",
+    "encoder_ms",
+    "solver_ms",
+    "total_ms",
+    "error",
+    "calls",
+    "chunk_calls",
+}
 PROBEFLOW = make_solver("probeflow").spec  # records are keyed on canonical specs
 
 
 def run_args(checkpoint, out, *extra):
-    return ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--solver", "probeflow", "--episodes", "2",
-            "--seeds", "0", "--max-steps", "20", "--out", str(out), *extra]
+    return [
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--solver",
+        "euler:n=2",
+        "--solver",
+        "probeflow",
+        "--episodes",
+        "2",
+        "--seeds",
+        "0",
+        "--max-steps",
+        "20",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def test_run_writes_records_and_resumes(checkpoint, tmp_path):
@@ -32,7 +63,10 @@ def test_run_writes_records_and_resumes(checkpoint, tmp_path):
     assert {(r["solver"], r["episode"]) for r in records} == {(s, e) for s in ("euler:n=2", PROBEFLOW) for e in (0, 1)}
     assert all(r["nfe"] == 2 for r in records if r["solver"] == "euler:n=2")
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert [(s["solver"], s["label"]) for s in summary["solvers"]] == [("euler:n=2", "euler:n=2"), (PROBEFLOW, "probeflow")]
+    assert [(s["solver"], s["label"]) for s in summary["solvers"]] == [
+        ("euler:n=2", "euler:n=2"),
+        (PROBEFLOW, "probeflow"),
+    ]
     manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
     assert manifest["config"]["seeds"] == [0] and manifest["versions"]["torch"]
     # the same command resumes: nothing is run twice
@@ -70,7 +104,18 @@ def test_same_seed_same_scene_and_noise_for_every_solver(checkpoint, tmp_path):
     ],
 )
 def test_bad_input_is_one_line_exit_2_nothing_written(checkpoint, tmp_path, extra, message):
-    args = ["run", "--policy", str(checkpoint), "--episodes", "1", "--seeds", "0", "--out", str(tmp_path / "run"), *extra]
+    args = [
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--episodes",
+        "1",
+        "--seeds",
+        "0",
+        "--out",
+        str(tmp_path / "run"),
+        *extra,
+    ]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 2, res.output
     assert message in res.stderr and "Traceback" not in res.output
@@ -93,7 +138,9 @@ def test_report_is_rebuilt_from_stored_results(checkpoint, tmp_path):
     pytest.importorskip("matplotlib")
     assert (tmp_path / "rep" / "r_pareto.png").stat().st_size > 1000
     # the same run twice is refused: an episode would count double
-    res = cli.invoke(app, ["report", "markdown", str(tmp_path / "run"), str(tmp_path / "run"), "--out", str(tmp_path / "x.md")])
+    res = cli.invoke(
+        app, ["report", "markdown", str(tmp_path / "run"), str(tmp_path / "run"), "--out", str(tmp_path / "x.md")]
+    )
     assert res.exit_code == 2 and "appears in both" in res.stderr
     res = cli.invoke(app, ["report", "markdown", str(tmp_path / "nothing"), "--out", str(tmp_path / "x.md")])
     assert res.exit_code == 2 and "not a run directory" in res.stderr
@@ -113,21 +160,51 @@ def test_export_float16_halves_the_checkpoint_and_keeps_actions(checkpoint, tmp_
     a.reset(seed=3, task="reach-v3")
     b.reset(seed=3, task="reach-v3")
     assert np.abs(a.predict_chunk(obs) - b.predict_chunk(obs)).max() < 1e-2
-    res = CliRunner().invoke(app, ["export", "--policy", str(checkpoint), "--out", str(tmp_path / "x"), "--dtype", "int8"])
+    res = CliRunner().invoke(
+        app, ["export", "--policy", str(checkpoint), "--out", str(tmp_path / "x"), "--dtype", "int8"]
+    )
     assert res.exit_code == 2 and "weights_dtype must be one of float32, float16, bfloat16" in res.stderr
 
 
 def test_two_workers_give_the_same_episodes_as_one(checkpoint, tmp_path):
     cli = CliRunner()
-    args = lambda out, w: ["run", "--policy", str(checkpoint), "--tasks", "reach-v3", "--solver", "euler:n=2",
-                           "--solver", "probeflow", "--episodes", "2", "--seeds", "0,1", "--max-steps", "16",
-                           "--workers", str(w), "--out", str(out)]
+    args = lambda out, w: [
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--tasks",
+        "reach-v3",
+        "--solver",
+        "euler:n=2",
+        "--solver",
+        "probeflow",
+        "--episodes",
+        "2",
+        "--seeds",
+        "0,1",
+        "--max-steps",
+        "16",
+        "--workers",
+        str(w),
+        "--out",
+        str(out),
+    ]
     for w in (1, 2):
         res = cli.invoke(app, args(tmp_path / f"w{w}", w))
         assert res.exit_code == 0, res.output
     load = lambda out: sorted(
-        (r["task"], r["seed"], r["episode"], r["solver"], r["success"], r["env_steps"], r["chunk_nfe"], r["chunk_similarity"])
-        for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines()))
+        (
+            r["task"],
+            r["seed"],
+            r["episode"],
+            r["solver"],
+            r["success"],
+            r["env_steps"],
+            r["chunk_nfe"],
+            r["chunk_similarity"],
+        )
+        for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines())
+    )
     one, two = load(tmp_path / "w1"), load(tmp_path / "w2")
     assert len(one) == 8 and one == two
     res = cli.invoke(app, args(tmp_path / "w0", 0))
@@ -135,12 +212,16 @@ def test_two_workers_give_the_same_episodes_as_one(checkpoint, tmp_path):
 
 
 def test_a_task_the_policy_was_not_trained_on_is_refused_up_front(checkpoint, tmp_path):
-    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--tasks", "push-v3", "--out", str(tmp_path / "r")])
+    res = CliRunner().invoke(
+        app, ["run", "--policy", str(checkpoint), "--tasks", "push-v3", "--out", str(tmp_path / "r")]
+    )
     assert res.exit_code == 2 and "was not trained on push-v3" in res.stderr and not (tmp_path / "r").exists()
 
 
 def test_a_policy_from_another_suite_is_refused_up_front(checkpoint, tmp_path):
-    res = CliRunner().invoke(app, ["run", "--suite", "libero_object", "--policy", str(checkpoint), "--out", str(tmp_path / "r")])
+    res = CliRunner().invoke(
+        app, ["run", "--suite", "libero_object", "--policy", str(checkpoint), "--out", str(tmp_path / "r")]
+    )
     assert res.exit_code == 2, res.output
     assert "trained on suite 'metaworld_mt50', not 'libero_object'" in res.stderr and not (tmp_path / "r").exists()
 
@@ -156,13 +237,16 @@ def test_each_suite_runs_its_own_bundled_policy_by_default(tmp_path):
     assert res.exit_code == 2 and "no bundled policy for suite 'libero_goal'" in res.stderr
 
 
-@pytest.mark.parametrize("tasks,policy", [
-    (None, "metaworld_wall_multimodal"),  # what `make run` runs: two tasks, minutes
-    ("reach-wall-v3", "metaworld_wall_multimodal"),
-    ("all", "metaworld_mt50_multimodal"),
-    ("easy", "metaworld_mt50_multimodal"),
-    ("reach-v3,reach-wall-v3", "metaworld_mt50_multimodal"),
-])
+@pytest.mark.parametrize(
+    "tasks,policy",
+    [
+        (None, "metaworld_wall_multimodal"),  # what `make run` runs: two tasks, minutes
+        ("reach-wall-v3", "metaworld_wall_multimodal"),
+        ("all", "metaworld_mt50_multimodal"),
+        ("easy", "metaworld_mt50_multimodal"),
+        ("reach-v3,reach-wall-v3", "metaworld_mt50_multimodal"),
+    ],
+)
 def test_metaworld_runs_the_first_bundled_policy_that_knows_the_tasks(tasks, policy):
     from probeflow_eval.run import RunConfig
 
@@ -178,8 +262,25 @@ def test_tasks_no_bundled_policy_knows_are_refused_naming_what_is_missing(tmp_pa
 
 
 def test_sweep_writes_a_normal_run_directory(checkpoint, tmp_path):
-    res = CliRunner().invoke(app, ["sweep", "probe-dt", "--values", "0.3,0.7", "--policy", str(checkpoint),
-                                   "--episodes", "1", "--seeds", "0", "--max-steps", "10", "--out", str(tmp_path / "s")])
+    res = CliRunner().invoke(
+        app,
+        [
+            "sweep",
+            "probe-dt",
+            "--values",
+            "0.3,0.7",
+            "--policy",
+            str(checkpoint),
+            "--episodes",
+            "1",
+            "--seeds",
+            "0",
+            "--max-steps",
+            "10",
+            "--out",
+            str(tmp_path / "s"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     solvers = json.loads((tmp_path / "s" / "manifest.json").read_text())["config"]["solvers"]
     assert solvers == ["probeflow:probe_dt=0.3", "probeflow:probe_dt=0.7"]
@@ -209,26 +310,63 @@ def test_bad_sweeps_are_refused(checkpoint, tmp_path, args, message):
 def test_ray_backend_gives_the_same_episodes(checkpoint, tmp_path):
     pytest.importorskip("ray")
     cli = CliRunner()
-    args = lambda out, *extra: ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--solver", "probeflow",
-                                "--episodes", "2", "--seeds", "0,1", "--max-steps", "12", "--out", str(out), *extra]
+    args = lambda out, *extra: [
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--solver",
+        "euler:n=2",
+        "--solver",
+        "probeflow",
+        "--episodes",
+        "2",
+        "--seeds",
+        "0,1",
+        "--max-steps",
+        "12",
+        "--out",
+        str(out),
+        *extra,
+    ]
     assert cli.invoke(app, args(tmp_path / "local")).exit_code == 0
     res = cli.invoke(app, args(tmp_path / "ray", "--backend", "ray", "--workers", "2"))
     assert res.exit_code == 0, res.output
     load = lambda out: sorted(
         (r["task"], r["seed"], r["episode"], r["solver"], r["success"], r["env_steps"], r["chunk_nfe"])
-        for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines()))
+        for r in map(json.loads, (out / "episodes.jsonl").read_text().splitlines())
+    )
     assert load(tmp_path / "local") == load(tmp_path / "ray") and len(load(tmp_path / "ray")) == 8
 
 
 def test_unknown_backend_is_refused(checkpoint, tmp_path):
-    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--backend", "slurm", "--out", str(tmp_path / "r")])
+    res = CliRunner().invoke(
+        app, ["run", "--policy", str(checkpoint), "--backend", "slurm", "--out", str(tmp_path / "r")]
+    )
     assert res.exit_code == 2 and "unknown --backend 'slurm'" in res.stderr and not (tmp_path / "r").exists()
 
 
 def test_videos_of_the_first_episodes(checkpoint, tmp_path):
     pytest.importorskip("PIL")
-    res = CliRunner().invoke(app, ["run", "--policy", str(checkpoint), "--solver", "euler:n=2", "--episodes", "2",
-                                   "--seeds", "0,1", "--max-steps", "3", "--videos", "1", "--out", str(tmp_path / "r")])
+    res = CliRunner().invoke(
+        app,
+        [
+            "run",
+            "--policy",
+            str(checkpoint),
+            "--solver",
+            "euler:n=2",
+            "--episodes",
+            "2",
+            "--seeds",
+            "0,1",
+            "--max-steps",
+            "3",
+            "--videos",
+            "1",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     gifs = sorted(p.name for p in (tmp_path / "r" / "videos").iterdir())
     assert gifs == ["reach-v3__euler:n=2__seed0_ep0.gif"]
@@ -265,8 +403,26 @@ def test_a_killed_worker_is_retried_and_nothing_is_lost_or_doubled(checkpoint, t
     import time
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "probeflow_eval.cli", "run", "--policy", str(checkpoint), "--solver", "euler:n=2",
-           "--episodes", "6", "--seeds", "0,1,2", "--max-steps", "40", "--workers", "2", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "probeflow_eval.cli",
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--solver",
+        "euler:n=2",
+        "--episodes",
+        "6",
+        "--seeds",
+        "0,1,2",
+        "--max-steps",
+        "40",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "MUJOCO_GL": "egl"})
     deadline = time.time() + 120
     while time.time() < deadline and not ((out / "episodes.jsonl").exists() and (out / "episodes.jsonl").read_text()):
@@ -300,7 +456,8 @@ def test_a_line_cut_by_a_kill_is_run_again(checkpoint, tmp_path):
 
     _, records = read_run(tmp_path / "run")
     assert sorted((r.solver, r.episode) for r in records) == sorted(
-        (json.loads(x)["solver"], json.loads(x)["episode"]) for x in lines)
+        (json.loads(x)["solver"], json.loads(x)["episode"]) for x in lines
+    )
 
 
 def test_an_env_that_raises_is_recorded_and_the_run_goes_on(checkpoint):
@@ -323,7 +480,9 @@ def test_an_env_that_raises_is_recorded_and_the_run_goes_on(checkpoint):
 
     env = make_env("metaworld_mt50", "reach-v3", max_episode_steps=20)
     policy = load_policy(checkpoint)
-    rec = run_episode(Unstable(env), policy, suite="metaworld_mt50", task="reach-v3", seed=0, episode=0, solver="euler:n=10")
+    rec = run_episode(
+        Unstable(env), policy, suite="metaworld_mt50", task="reach-v3", seed=0, episode=0, solver="euler:n=10"
+    )
     assert rec.error == "RuntimeError: MuJoCo instability" and rec.success is False and rec.env_steps == 3
     ok = run_episode(env, policy, suite="metaworld_mt50", task="reach-v3", seed=0, episode=1, solver="euler:n=10")
     assert ok.error is None and ok.env_steps > 3
@@ -334,7 +493,9 @@ def test_each_suite_says_its_own_step_limit():
     from probeflow_eval.envs import get_suite
 
     assert get_suite("metaworld_mt50").default_max_steps() == 500
-    assert [get_suite(s).default_max_steps() for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")] == [220, 280, 300, 520]
+    assert [
+        get_suite(s).default_max_steps() for s in ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+    ] == [220, 280, 300, 520]
 
 
 def test_command_lines_are_written_once_and_shell_quoted():
@@ -342,8 +503,11 @@ def test_command_lines_are_written_once_and_shell_quoted():
 
     from probeflow_eval._command import command_line
 
-    line = command_line("report experts", [("--out", "a b.md"), ("--overwrite", True), ("--title", None),
-                                           ("--record-chunks", False)], positional=["data/x y", "data/z"])
+    line = command_line(
+        "report experts",
+        [("--out", "a b.md"), ("--overwrite", True), ("--title", None), ("--record-chunks", False)],
+        positional=["data/x y", "data/z"],
+    )
     assert line == "probeflow-eval report experts 'data/x y' data/z --out 'a b.md' --overwrite"
     assert shlex.split(line)[3:] == ["data/x y", "data/z", "--out", "a b.md", "--overwrite"]
 

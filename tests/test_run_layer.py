@@ -25,6 +25,7 @@ PACKAGE = ROOT / "probeflow_eval"
 
 def strict_json(text: str):
     """json.loads that refuses NaN / Infinity (what JavaScript's JSON.parse does)."""
+
     def refuse(token):
         raise ValueError(f"non-standard JSON token {token}")
 
@@ -33,20 +34,37 @@ def strict_json(text: str):
 
 # ---------------------------------------------------------------- resolved once, refused up front
 def tiny(checkpoint, out, *extra):
-    return ["run", "--policy", str(checkpoint), "--episodes", "1", "--seeds", "0", "--max-steps", "8", "--out", str(out),
-            *extra]
+    return [
+        "run",
+        "--policy",
+        str(checkpoint),
+        "--episodes",
+        "1",
+        "--seeds",
+        "0",
+        "--max-steps",
+        "8",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("extra,message", [
-    (["--solver", "probeflow", "--solver", "probeflow:epsilon=0.008"],
-     "--solver probeflow and --solver probeflow:epsilon=0.008 are the same solver"),
-    (["--solver", "euler:n=10", "--solver", "euler"], "--solver euler:n=10 and --solver euler are the same solver"),
-    (["--solver", "euler:n=2", "--n-action-steps", "0"], "--n-action-steps must be an int in 1..16"),
-    (["--solver", "euler:n=2", "--n-action-steps", "17"], "--n-action-steps must be an int in 1..16"),
-    (["--solver", "euler:n=2", "--max-steps", "0"], "--max-steps must be an int >= 1"),
-    (["--solver", "euler:n=2", "--device", "cuda:0"], "CUDA is not available"),
-])
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (
+            ["--solver", "probeflow", "--solver", "probeflow:epsilon=0.008"],
+            "--solver probeflow and --solver probeflow:epsilon=0.008 are the same solver",
+        ),
+        (["--solver", "euler:n=10", "--solver", "euler"], "--solver euler:n=10 and --solver euler are the same solver"),
+        (["--solver", "euler:n=2", "--n-action-steps", "0"], "--n-action-steps must be an int in 1..16"),
+        (["--solver", "euler:n=2", "--n-action-steps", "17"], "--n-action-steps must be an int in 1..16"),
+        (["--solver", "euler:n=2", "--max-steps", "0"], "--max-steps must be an int >= 1"),
+        (["--solver", "euler:n=2", "--device", "cuda:0"], "CUDA is not available"),
+    ],
+)
 def test_bad_settings_exit_2_with_one_line_and_nothing_written(checkpoint, tmp_path, extra, message):
     if "cuda:0" in extra:
         pytest.importorskip("torch").cuda.is_available() and pytest.skip("a GPU is present")
@@ -57,7 +75,11 @@ def test_bad_settings_exit_2_with_one_line_and_nothing_written(checkpoint, tmp_p
 
 
 def test_every_spelling_of_a_solver_resolves_to_one_canonical_spec():
-    for a, b in [("probeflow", "probeflow:epsilon=0.008,n_max=10"), ("euler", "euler:n=10"), ("rk45", "rk45:rtol=1e-3")]:
+    for a, b in [
+        ("probeflow", "probeflow:epsilon=0.008,n_max=10"),
+        ("euler", "euler:n=10"),
+        ("rk45", "rk45:rtol=1e-3"),
+    ]:
         assert make_solver(a).spec == make_solver(b).spec
         assert make_solver(make_solver(a).spec) == make_solver(a)
 
@@ -65,9 +87,14 @@ def test_every_spelling_of_a_solver_resolves_to_one_canonical_spec():
 @pytest.mark.sim
 def test_what_a_run_writes_is_strict_json_and_resuming_another_spelling_is_the_same_run(checkpoint, tmp_path):
     out = tmp_path / "run"
-    assert CliRunner().invoke(app, tiny(checkpoint, out, "--solver", "probeflow", "--solver", "euler:n=2")).exit_code == 0
+    assert (
+        CliRunner().invoke(app, tiny(checkpoint, out, "--solver", "probeflow", "--solver", "euler:n=2")).exit_code == 0
+    )
     records = [EpisodeRecord.from_json(strict_json(line)) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    summary, manifest = strict_json((out / "summary.json").read_text()), strict_json((out / "manifest.json").read_text())
+    summary, manifest = (
+        strict_json((out / "summary.json").read_text()),
+        strict_json((out / "manifest.json").read_text()),
+    )
     assert {r.solver for r in records} == {make_solver("probeflow").spec, "euler:n=2"}
     assert all(math.isnan(x) for r in records if r.solver == "euler:n=2" for x in r.chunk_similarity)  # null -> NaN
     assert all(r.chunk_calls and len(r.chunk_calls) == r.chunks for r in records)
@@ -96,10 +123,14 @@ def test_a_run_reproduces_from_its_manifest(checkpoint, tmp_path):
     again = tmp_path / "again"
     res = CliRunner().invoke(app, ["run", "--config", str(out / "manifest.json"), "--out", str(again)])
     assert res.exit_code == 0, res.output
-    strip = lambda p: sorted((r["solver"], r["episode"], r["success"], r["env_steps"], r["chunk_nfe"])
-                             for r in map(json.loads, (p / "episodes.jsonl").read_text().splitlines()))
+    strip = lambda p: sorted(
+        (r["solver"], r["episode"], r["success"], r["env_steps"], r["chunk_nfe"])
+        for r in map(json.loads, (p / "episodes.jsonl").read_text().splitlines())
+    )
     assert strip(again) == strip(out)
-    res = CliRunner().invoke(app, ["run", "--config", str(out / "manifest.json"), "--episodes", "3", "--out", str(again)])
+    res = CliRunner().invoke(
+        app, ["run", "--config", str(out / "manifest.json"), "--episodes", "3", "--out", str(again)]
+    )
     assert res.exit_code == 2 and "leave out the run flags given beside it (episodes)" in res.stderr
 
 
@@ -110,7 +141,9 @@ def test_an_archived_run_reads_the_same_and_is_never_written(checkpoint, tmp_pat
     from probeflow_eval.run.rundir import read_run
 
     out = tmp_path / "run"
-    assert CliRunner().invoke(app, tiny(checkpoint, out, "--solver", "euler:n=2", "--solver", "euler:n=1")).exit_code == 0
+    assert (
+        CliRunner().invoke(app, tiny(checkpoint, out, "--solver", "euler:n=2", "--solver", "euler:n=1")).exit_code == 0
+    )
     _, before = read_run(out)
     episodes = out / "episodes.jsonl"
     (out / "episodes.jsonl.gz").write_bytes(gzip.compress(episodes.read_bytes()))
@@ -133,8 +166,13 @@ def test_the_reproducing_command_names_a_whole_selection_by_its_name():
 
 
 def test_config_json_round_trips():
-    config = RunConfig.resolve(policy="metaworld_wall_multimodal", solvers=["euler:n=3", "probeflow:epsilon=0.002"],
-                               episodes=3, seeds="1,2", n_action_steps=4)
+    config = RunConfig.resolve(
+        policy="metaworld_wall_multimodal",
+        solvers=["euler:n=3", "probeflow:epsilon=0.002"],
+        episodes=3,
+        seeds="1,2",
+        n_action_steps=4,
+    )
     assert RunConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
     with pytest.raises(ValueError, match="unknown run config field"):
         RunConfig.from_json({**config.to_json(), "epsiodes": 3})
@@ -146,7 +184,9 @@ def _committed_reports():
         found = re.search(r"report: `probeflow-eval report markdown ([^`]+)`", md.read_text())
         if found:
             args = shlex.split(found.group(1))
-            runs = [a for i, a in enumerate(args) if not a.startswith("--") and (i == 0 or not args[i - 1].startswith("--"))]
+            runs = [
+                a for i, a in enumerate(args) if not a.startswith("--") and (i == 0 or not args[i - 1].startswith("--"))
+            ]
             fidelity = args[args.index("--fidelity") + 1] if "--fidelity" in args else None
             yield pytest.param(md, runs, fidelity, id=md.relative_to(ROOT / "reports").as_posix())
 
@@ -155,8 +195,9 @@ def _committed_reports():
 def test_committed_reports_regenerate_with_identical_table_rows(tmp_path, report, runs, fidelity):
     from probeflow_eval.report import write_markdown
 
-    out = write_markdown([ROOT / r for r in runs], tmp_path / "r.md", plots=False,
-                         fidelity=ROOT / fidelity if fidelity else None)
+    out = write_markdown(
+        [ROOT / r for r in runs], tmp_path / "r.md", plots=False, fidelity=ROOT / fidelity if fidelity else None
+    )
     rows = lambda p: [line for line in p.read_text().splitlines() if line.startswith("|")]
     assert rows(out) == rows(report)
 
@@ -168,13 +209,40 @@ def test_an_allocation_figure_with_no_successful_episode_is_skipped_and_said(tmp
     run = tmp_path / "run"
     run.mkdir()
     spec = make_solver("probeflow").spec
-    (run / "manifest.json").write_text(json.dumps({
-        "config": {"suite": "metaworld_mt50", "policy": "p", "solvers": ["probeflow"]}, "command": "probeflow-eval run",
-        "versions": {}, "hardware": {}, "torch_threads": 1}))
-    rec = EpisodeRecord(suite="metaworld_mt50", task="reach-v3", seed=0, episode=0, solver=spec, success=False,
-                        env_steps=9, chunks=2, nfe=2.0, steps=2.0, calls=2.0, similarity=0.99, encoder_ms=1.0,
-                        solver_ms=1.0, total_ms=2.0, env_ms=0.1, wall_s=0.1, chunk_nfe=(2, 2), chunk_steps=(2, 2),
-                        chunk_calls=(2, 2), chunk_similarity=(0.99, 0.98))
+    (run / "manifest.json").write_text(
+        json.dumps(
+            {
+                "config": {"suite": "metaworld_mt50", "policy": "p", "solvers": ["probeflow"]},
+                "command": "probeflow-eval run",
+                "versions": {},
+                "hardware": {},
+                "torch_threads": 1,
+            }
+        )
+    )
+    rec = EpisodeRecord(
+        suite="metaworld_mt50",
+        task="reach-v3",
+        seed=0,
+        episode=0,
+        solver=spec,
+        success=False,
+        env_steps=9,
+        chunks=2,
+        nfe=2.0,
+        steps=2.0,
+        calls=2.0,
+        similarity=0.99,
+        encoder_ms=1.0,
+        solver_ms=1.0,
+        total_ms=2.0,
+        env_ms=0.1,
+        wall_s=0.1,
+        chunk_nfe=(2, 2),
+        chunk_steps=(2, 2),
+        chunk_calls=(2, 2),
+        chunk_similarity=(0.99, 0.98),
+    )
     (run / "episodes.jsonl").write_text(json.dumps(rec.to_json()) + "\n")
     text = write_markdown([run], tmp_path / "r.md").read_text()
     assert "No step-allocation figure: `probeflow` had no successful episode" in text
@@ -188,7 +256,7 @@ def _module_imports(path: Path) -> set[str]:
     for node in ast.parse(path.read_text()).body:
         if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
             continue
-        for sub in ([node] if isinstance(node, (ast.Import, ast.ImportFrom)) else []):
+        for sub in [node] if isinstance(node, (ast.Import, ast.ImportFrom)) else []:
             names = [a.name for a in sub.names] if isinstance(sub, ast.Import) else [sub.module or ""]
             found |= {n for n in names if n.startswith("probeflow_eval")}
     return found

@@ -9,9 +9,9 @@ import typing
 import pytest
 import torch
 import torch.nn.functional as F
+from problems import PROBLEMS, ROTATION, CountingVelocity, _j, _tshape
 
 from probeflow_eval.solvers import SOLVERS, NonFiniteVelocityError, list_solvers, make_solver
-from problems import PROBLEMS, ROTATION, CountingVelocity, _j, _tshape
 
 ALL = list_solvers()
 ORDERED = [name for name in ALL if SOLVERS.get(name).order is not None]
@@ -115,7 +115,10 @@ def algorithm1(f, x0, cond, epsilon=0.008, probe_dt=0.5, n_min=2, n_max=10, n_st
 
 
 def per_sample_reference(x0, cond, **options):
-    results = [algorithm1(curved_velocity, x0[i : i + 1], {"omega": cond["omega"][i : i + 1]}, **options) for i in range(len(x0))]
+    results = [
+        algorithm1(curved_velocity, x0[i : i + 1], {"omega": cond["omega"][i : i + 1]}, **options)
+        for i in range(len(x0))
+    ]
     return (
         torch.cat([r[0] for r in results]),
         [r[1] for r in results],
@@ -171,7 +174,16 @@ def test_probeflow_n_min_finishes_from_probe_without_extra_call():
 def test_probeflow_step_count_function():
     s = make_solver("probeflow")
     # 1 - S in [0, eps) -> n_min; each further eps adds n_step; clipped to n_max; S > 1 (rounding) -> n_min
-    assert [s.steps_for(v) for v in (1.0, 1.0000001, 0.995, 0.99, 0.985, 0.975, 0.5, -1.0)] == [2, 2, 2, 4, 4, 8, 10, 10]
+    assert [s.steps_for(v) for v in (1.0, 1.0000001, 0.995, 0.99, 0.985, 0.975, 0.5, -1.0)] == [
+        2,
+        2,
+        2,
+        4,
+        4,
+        8,
+        10,
+        10,
+    ]
 
 
 def released_batch_min(f, x0, cond, epsilon=0.008, probe_dt=0.5, n_max=20):
@@ -227,7 +239,9 @@ def test_probeflow_batch_modes_agree_at_batch_one():
     x0, cond = curved_batch(12)
     for i in range(12):
         xi, ci = x0[i : i + 1], {"omega": cond["omega"][i : i + 1]}
-        a, b = (make_solver("probeflow", n_max=20, batch=m).solve(curved_velocity, xi, ci) for m in ("per_sample", "min"))
+        a, b = (
+            make_solver("probeflow", n_max=20, batch=m).solve(curved_velocity, xi, ci) for m in ("per_sample", "min")
+        )
         assert a.nfe.tolist() == b.nfe.tolist() and torch.equal(a.x1, b.x1)
 
 
@@ -330,7 +344,9 @@ def test_batch_equals_each_sample_alone(spec):
     x0, cond = curved_batch(12)
     batched = solver.solve(curved_velocity, x0, cond)
     torch.testing.assert_close(batched.x1, solve_alone(solver, curved_velocity, x0, cond), rtol=1e-9, atol=1e-9)
-    alone_nfe = [int(solver.solve(curved_velocity, x0[i : i + 1], {"omega": cond["omega"][i : i + 1]}).nfe) for i in range(12)]
+    alone_nfe = [
+        int(solver.solve(curved_velocity, x0[i : i + 1], {"omega": cond["omega"][i : i + 1]}).nfe) for i in range(12)
+    ]
     assert batched.nfe.tolist() == alone_nfe
 
 
@@ -429,7 +445,9 @@ def test_inf_at_start_raises(name):
 
 def test_wrong_velocity_shape_is_reported():
     x0 = torch.randn(3, 4, 2)
-    with pytest.raises(ValueError, match=r"euler: velocity\(x, t, cond\) must return a tensor shaped like x \(3, 4, 2\), got \(3, 8\)"):
+    with pytest.raises(
+        ValueError, match=r"euler: velocity\(x, t, cond\) must return a tensor shaped like x \(3, 4, 2\), got \(3, 8\)"
+    ):
         make_solver("euler").solve(lambda x, t, c: x.reshape(3, 8), x0)
 
 
@@ -485,7 +503,8 @@ BAD = [
     ("schedule:times=0/nan/1", "times must be finite"),
     (
         "schedule:times=0/half/1",
-        r"option 'times' of solver 'schedule' expects '/'-separated values, each a float \(e\.g\. 0/0\.5/1\), got '0/half/1'",
+        r"option 'times' of solver 'schedule' expects '/'-separated values, each a float "
+        r"\(e\.g\. 0/0\.5/1\), got '0/half/1'",
     ),
     ("schedule:times=0//1", "expects '/'-separated values"),
     ("dense_jump:n=1", r"dense_jump: n must be >= 2 .*, got 1"),
@@ -535,7 +554,10 @@ def test_probe_table_that_encodes_the_epsilon_rule_is_probeflow():
     eps = 0.004
     table = make_solver(f"probe_table:s={'/'.join(str(1 - k * eps) for k in (4, 3, 2, 1))},n=10/8/6/4/2")
     x0, cond = curved_batch()
-    a, b = table.solve(curved_velocity, x0, cond), make_solver("probeflow", epsilon=eps).solve(curved_velocity, x0, cond)
+    a, b = (
+        table.solve(curved_velocity, x0, cond),
+        make_solver("probeflow", epsilon=eps).solve(curved_velocity, x0, cond),
+    )
     assert len(set(b.steps.tolist())) >= 3  # the batch really mixes bands
     assert torch.equal(a.steps, b.steps) and torch.equal(a.nfe, b.nfe) and torch.equal(a.x1, b.x1)
 
@@ -545,13 +567,16 @@ def test_probe_table_bands():
     assert [solver.steps_for(s) for s in (-0.5, 0.899, 0.9, 0.95, 0.99, 1.0)] == [12, 12, 6, 6, 2, 2]
 
 
-@pytest.mark.parametrize("spec,message", [
-    ("probe_table:s=0.99/0.9,n=6/4/2", "s must strictly increase"),
-    ("probe_table:s=0.9/0.99,n=6/2", "n must list len(s) + 1 = 3 step counts"),
-    ("probe_table:s=0.9,n=2/6", "n must not increase with S"),
-    ("probe_table:s=0.9,n=4/1", "every n must be >= 2"),
-    ("probe_table:s=1.5,n=4/2", "s thresholds must be in (-1, 1]"),
-])
+@pytest.mark.parametrize(
+    "spec,message",
+    [
+        ("probe_table:s=0.99/0.9,n=6/4/2", "s must strictly increase"),
+        ("probe_table:s=0.9/0.99,n=6/2", "n must list len(s) + 1 = 3 step counts"),
+        ("probe_table:s=0.9,n=2/6", "n must not increase with S"),
+        ("probe_table:s=0.9,n=4/1", "every n must be >= 2"),
+        ("probe_table:s=1.5,n=4/2", "s thresholds must be in (-1, 1]"),
+    ],
+)
 def test_probe_table_rejects_tables_that_make_no_sense(spec, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         make_solver(spec)

@@ -17,6 +17,6 @@ On-disk layout of a dataset directory::
 Every episode is kept, successful or not (``success`` says which); training filters.
 """
 
-from probeflow_eval.data._format import DemoDataset, TaskDemos, load_dataset, write_task_demos, write_meta
+from probeflow_eval.data._format import DemoDataset, TaskDemos, load_dataset, write_meta, write_task_demos
 
 __all__ = ["DemoDataset", "TaskDemos", "load_dataset", "write_meta", "write_task_demos"]

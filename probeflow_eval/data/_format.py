@@ -77,8 +77,11 @@ def task_demos_bytes(demos: TaskDemos) -> bytes:
         for name, array in arrays.items():
             member = io.BytesIO()
             np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
-            zf.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME), member.getvalue(),
-                        compress_type=zipfile.ZIP_DEFLATED)
+            zf.writestr(
+                zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME),
+                member.getvalue(),
+                compress_type=zipfile.ZIP_DEFLATED,
+            )
     return out.getvalue()
 
 
@@ -111,7 +114,9 @@ def load_dataset(root: str | Path) -> DemoDataset:
     root = Path(root)
     meta_path = root / "meta.json"
     if not meta_path.is_file():
-        raise FileNotFoundError(f"{root} is not a demonstration dataset: no meta.json (make one with `probeflow-eval collect`)")
+        raise FileNotFoundError(
+            f"{root} is not a demonstration dataset: no meta.json (make one with `probeflow-eval collect`)"
+        )
     meta = json.loads(meta_path.read_text())
     if meta.get("format") != FORMAT:
         raise ValueError(f"{meta_path}: expected format {FORMAT!r}, got {meta.get('format')!r}")
@@ -121,5 +126,7 @@ def load_dataset(root: str | Path) -> DemoDataset:
         if not path.is_file():
             raise FileNotFoundError(f"{root}: meta.json lists task {task!r} but {path.name} is missing")
         with np.load(path) as z:
-            tasks[task] = TaskDemos(task=task, **{k: z[k] for k in ("state", "action", "episode_ends", "success", "mode", "seed")})
+            tasks[task] = TaskDemos(
+                task=task, **{k: z[k] for k in ("state", "action", "episode_ends", "success", "mode", "seed")}
+            )
     return DemoDataset(root=root, meta=meta, tasks=tasks)

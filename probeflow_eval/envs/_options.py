@@ -20,8 +20,6 @@ def option(default: Any, doc: str) -> Any:
     return dataclasses.field(default=default, metadata={"doc": doc})
 
 
-
-
 def check_seed(seed: Any) -> None:
     if seed is not None and not (is_int(seed) and seed >= 0):
         raise ValueError(f"seed must be None or an int >= 0, got {seed!r}")

@@ -128,8 +128,16 @@ class ViaPointExpert:
 
     n_modes = 2
 
-    def __init__(self, env: gymnasium.Env, *, offset: float = 0.12, lift: float = 0.05, reach_tol: float = 0.03,
-                 max_detour_steps: int = 80, gain: float = 10.0) -> None:
+    def __init__(
+        self,
+        env: gymnasium.Env,
+        *,
+        offset: float = 0.12,
+        lift: float = 0.05,
+        reach_tol: float = 0.03,
+        max_detour_steps: int = 80,
+        gain: float = 10.0,
+    ) -> None:
         self.base, self.task = base_expert(env), env.unwrapped.task
         self.offset, self.lift, self.reach_tol, self.gain = offset, lift, reach_tol, gain
         self.max_detour_steps = max_detour_steps
@@ -176,8 +184,15 @@ class WallDetourExpert:
 
     n_modes = 2
 
-    def __init__(self, env: gymnasium.Env, *, margin: float = 0.1, height: float = 0.07, reach_tol: float = 0.02,
-                 gain: float = 10.0) -> None:
+    def __init__(
+        self,
+        env: gymnasium.Env,
+        *,
+        margin: float = 0.1,
+        height: float = 0.07,
+        reach_tol: float = 0.02,
+        gain: float = 10.0,
+    ) -> None:
         task = env.unwrapped.task
         if task not in _WALL_TASKS:
             raise ValueError(f"expert style 'wall_detour' supports the tasks {', '.join(_WALL_TASKS)}, got {task!r}")
@@ -244,8 +259,10 @@ class BowlRimExpert:
         libero = env.unwrapped.suite in _LIBERO_SUITES
         self._bases = [base_expert(env, centre_first=True, rim_side=side) for side in self.RIM_SIDES] if libero else []
         if not self._bases or any(getattr(base, "kind", None) != "bowl" for base in self._bases):
-            raise ValueError(f"expert style 'bowl_rim' needs a bowl-picking LIBERO expert (libero_spatial), "
-                             f"not one for {self.task!r}")
+            raise ValueError(
+                f"expert style 'bowl_rim' needs a bowl-picking LIBERO expert (libero_spatial), "
+                f"not one for {self.task!r}"
+            )
 
     @property
     def base(self) -> BaseExpert:

@@ -123,8 +123,10 @@ def _task_goals(suite: str, task: str) -> tuple[tuple[str, str], ...]:
     goals = []
     for clause in clauses:
         if clause[0].lower() not in PLACE_PREDICATES or len(clause) != 3:
-            raise ValueError(f"{task}: the goal ({' '.join(clause)}) needs a primitive the scripted expert does not "
-                             f"have (it can put objects {' or '.join(PLACE_PREDICATES)} other objects)")
+            raise ValueError(
+                f"{task}: the goal ({' '.join(clause)}) needs a primitive the scripted expert does not "
+                f"have (it can put objects {' or '.join(PLACE_PREDICATES)} other objects)"
+            )
         goals.append((clause[1], re.sub(r"_contain_region$", "", clause[2])))
     return tuple(goals)
 
@@ -262,8 +264,10 @@ class LiberoPickPlaceExpert:
             return True
         return bool(
             np.linalg.norm(state[:3] - self._last[:3]) > 0.06
-            or (self.phase in ("centre", "above", "descend")
-                and np.linalg.norm(state[self._obj] - self._last[self._obj]) > 0.06)
+            or (
+                self.phase in ("centre", "above", "descend")
+                and np.linalg.norm(state[self._obj] - self._last[self._obj]) > 0.06
+            )
         )
 
     def _next(self, phase: str) -> None:
@@ -456,8 +460,10 @@ def make_libero_expert(
     names = {name for name, _ in layout}
     for _, target in goals:
         if f"{target}_pos" not in names and layout:
-            raise ValueError(f"{task}: the target {target!r} is a fixture or a region of one, not an object in the state; "
-                             "the scripted expert places objects in or on other objects only")
+            raise ValueError(
+                f"{task}: the target {target!r} is a fixture or a region of one, not an object in the state; "
+                "the scripted expert places objects in or on other objects only"
+            )
     experts = [
         LiberoPickPlaceExpert(layout, obj, target, kind="bowl" if "bowl" in obj else "object", **kwargs)
         for obj, target in goals

@@ -2,8 +2,9 @@
 
 Episodes are submitted one at a time (every solver on it), so records come back, and are flushed, per episode.
 Ray restarts a dead actor and retries its task once (``max_restarts`` / ``max_task_retries``); an episode
-that fails after that is recorded as errors (no outcome, rerun on resume), and the run goes on. On a stop, tasks in flight
-are ended by killing their actors, and a Ray instance this run started is shut down, its processes with it.
+that fails after that is recorded as errors (no outcome, rerun on resume), and the run goes on. On a stop,
+tasks in flight are ended by killing their actors, and a Ray instance this run started is shut down, its
+processes with it.
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ class RayBackend:
             if os.environ.get("RAY_ADDRESS"):
                 ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
             else:  # a local instance, reachable on loopback only
-                ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1")
+                ray.init(
+                    num_cpus=self.workers, include_dashboard=False, log_to_driver=False, _node_ip_address="127.0.0.1"
+                )
             interrupt.install()  # ray.init puts its own SIGTERM handler (exit 1, no summary) in place of ours
         actors: list[Any] = []
         try:
@@ -51,8 +54,16 @@ class RayBackend:
             if started_here:
                 ray.shutdown()
 
-    def _loop(self, ray: Any, config: RunConfig, units: list[Unit], done: set[RecordKey], emit: Emit,
-              interrupt: Interrupt, actors: list[Any]) -> None:
+    def _loop(
+        self,
+        ray: Any,
+        config: RunConfig,
+        units: list[Unit],
+        done: set[RecordKey],
+        emit: Emit,
+        interrupt: Interrupt,
+        actors: list[Any],
+    ) -> None:
         actor_cls = ray.remote(num_cpus=1, max_restarts=1, max_task_retries=1)(_Actor)
         actors += [actor_cls.remote(config, self.run_dir) for _ in range(min(self.workers, len(units)) or 1)]
         idle, pending = list(actors), {}

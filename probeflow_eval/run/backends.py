@@ -31,7 +31,9 @@ STOP_GRACE_S = 5.0
 
 
 class Backend(Protocol):
-    def run(self, config: RunConfig, units: list[Unit], done: set[RecordKey], emit: Emit, interrupt: Interrupt) -> None: ...
+    def run(
+        self, config: RunConfig, units: list[Unit], done: set[RecordKey], emit: Emit, interrupt: Interrupt
+    ) -> None: ...
 
 
 #: name -> factory(workers, run_dir) -> Backend (run_dir: where workers put videos and recorded chunks)
@@ -160,8 +162,15 @@ class ProcessBackend:
                 elif kind == "error":
                     slot.error = payload
 
-    def _retry(self, config: RunConfig, dead: _Slot, todo: collections.deque, attempts: collections.Counter,
-               done: set[RecordKey], emit: Emit) -> bool:
+    def _retry(
+        self,
+        config: RunConfig,
+        dead: _Slot,
+        todo: collections.deque,
+        attempts: collections.Counter,
+        done: set[RecordKey],
+        emit: Emit,
+    ) -> bool:
         """A worker died: queue its unit once more, or record what is missing as errors. True: work remains."""
         self._pump([dead], emit, timeout=0)  # records it sent before dying
         dead.process.join()
@@ -170,8 +179,12 @@ class ProcessBackend:
         if unit is not None:
             attempts[unit] += 1
             if attempts[unit] == 1:
-                print(f"warning: a worker died ({error}) running {unit.task} seed {unit.seed}; retrying its unit once "
-                      "in a fresh worker", file=sys.stderr, flush=True)
+                print(
+                    f"warning: a worker died ({error}) running {unit.task} seed {unit.seed}; retrying its unit once "
+                    "in a fresh worker",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 todo.appendleft(unit)
             else:
                 for rec in errored_records(config, unit, done, f"worker failed twice: {error}"):

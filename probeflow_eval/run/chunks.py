@@ -86,8 +86,10 @@ def with_chunks(run_dir: Path, records: Iterable[EpisodeRecord]) -> list[Episode
     if not present:
         raise ValueError(f"{run_dir} has no recorded chunks; record them with `probeflow-eval run --record-chunks`")
     if missing:
-        warn(f"{len(missing)} of {len(missing) + len(present)} episode records have no chunk file (e.g. "
-             f"{chunk_file(run_dir, missing[0].key())}); their chunks are left out")
+        warn(
+            f"{len(missing)} of {len(missing) + len(present)} episode records have no chunk file (e.g. "
+            f"{chunk_file(run_dir, missing[0].key())}); their chunks are left out"
+        )
     return present
 
 
@@ -114,8 +116,9 @@ def read_chunk_files(run_dir: Path, records: Iterable[EpisodeRecord]) -> ChunkSe
         index += list(range(len(found.x0)))
     if not x0:
         raise ValueError(f"{run_dir}: no chunk files to read")
-    stacked = {k: torch.cat(v) if isinstance(v[0], torch.Tensor) else [x for part in v for x in part]
-               for k, v in obs.items()}
+    stacked = {
+        k: torch.cat(v) if isinstance(v[0], torch.Tensor) else [x for part in v for x in part] for k, v in obs.items()
+    }
     return ChunkSet(stacked, torch.cat(x0), source, index)
 
 
@@ -140,8 +143,9 @@ def _read_file(path: Path, rec: EpisodeRecord) -> _ChunkFile:
             meta = fh.metadata() or {}
             tensors = {name: fh.get_tensor(name) for name in fh.keys()}
     except SafetensorError as err:
-        raise _bad(path, f"a {FORMAT} safetensors file as `run --record-chunks` writes",
-                   f"an unreadable file ({err})") from None
+        raise _bad(
+            path, f"a {FORMAT} safetensors file as `run --record-chunks` writes", f"an unreadable file ({err})"
+        ) from None
     if meta.get("format") != FORMAT:
         raise _bad(path, f"format {FORMAT!r} in its metadata", f"{meta.get('format')!r}")
     key = json.loads(json.dumps(list(rec.key())))
@@ -156,8 +160,11 @@ def _read_file(path: Path, rec: EpisodeRecord) -> _ChunkFile:
     stopped = rec.error is not None or getattr(rec, "failure", None) is not None
     n = rec.chunks + 1 if stopped and len(x0) == rec.chunks + 1 else rec.chunks
     if x0.ndim != 3 or len(x0) != n:
-        raise _bad(path, f"x0 of shape [{rec.chunks} chunks (the record's count), horizon, action_dim]",
-                   f"shape {list(x0.shape)}")
+        raise _bad(
+            path,
+            f"x0 of shape [{rec.chunks} chunks (the record's count), horizon, action_dim]",
+            f"shape {list(x0.shape)}",
+        )
     obs = {}
     for name, value in tensors.items():
         if not name.startswith("obs."):
@@ -191,9 +198,13 @@ def _check_tensor(path: Path, name: str, value: torch.Tensor, floating: bool = T
 
 def _check_like(found: _ChunkFile, first: _ChunkFile) -> None:
     """Every file of one run has the same inputs, each of one per-chunk shape (the stacking needs it)."""
+
     def shapes(f: _ChunkFile) -> dict[str, Any]:
-        return {"x0": list(f.x0.shape[1:]), **{f"obs.{k}": list(v.shape[1:]) for k, v in f.tensors.items()},
-                **{f"obs_other.{k}": "list" for k in f.other}}
+        return {
+            "x0": list(f.x0.shape[1:]),
+            **{f"obs.{k}": list(v.shape[1:]) for k, v in f.tensors.items()},
+            **{f"obs_other.{k}": "list" for k in f.other},
+        }
 
     if shapes(found) != shapes(first):
         raise _bad(found.path, f"the per-chunk shapes of {first.path.name}: {shapes(first)}", f"{shapes(found)}")

@@ -56,21 +56,39 @@ class RunConfig:
     """
 
     suite: str = _field("metaworld_mt50", "--suite", "env suite")
-    tasks: tuple[str, ...] = _field((), "--tasks", "comma-separated tasks or groups, or 'all' (default: the policy's "
-                                    "tasks; all of the suite's for a language-conditioned policy)")
-    policy: str = _field("", "--policy", "a bundled policy name or a checkpoint directory (default: the first of "
-                         "the suite's bundled policies trained on every task asked for)")
-    solvers: tuple[SolverChoice, ...] = _field(tuple(SolverChoice.parse(s) for s in DEFAULT_SOLVERS), "--solver",
-                                               "solver spec, repeatable (default: the paper's set)")
+    tasks: tuple[str, ...] = _field(
+        (),
+        "--tasks",
+        "comma-separated tasks or groups, or 'all' (default: the policy's "
+        "tasks; all of the suite's for a language-conditioned policy)",
+    )
+    policy: str = _field(
+        "",
+        "--policy",
+        "a bundled policy name or a checkpoint directory (default: the first of "
+        "the suite's bundled policies trained on every task asked for)",
+    )
+    solvers: tuple[SolverChoice, ...] = _field(
+        tuple(SolverChoice.parse(s) for s in DEFAULT_SOLVERS),
+        "--solver",
+        "solver spec, repeatable (default: the paper's set)",
+    )
     episodes: int = _field(10, "--episodes", "episodes per task per seed")
     seeds: tuple[int, ...] = _field((0, 1, 2, 3, 4), "--seeds", "comma-separated evaluation seeds")
-    max_steps: int | None = _field(None, "--max-steps", "env step limit per episode (default: the suite's; MetaWorld "
-                                   "500, LIBERO 220-520)")
+    max_steps: int | None = _field(
+        None, "--max-steps", "env step limit per episode (default: the suite's; MetaWorld 500, LIBERO 220-520)"
+    )
     n_action_steps: int | None = _field(None, "--n-action-steps", "actions executed per chunk (default: the policy's)")
     device: str = _field("cpu", "--device", "torch device")
-    videos: int = _field(0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)")
-    record_chunks: bool = _field(False, "--record-chunks", "store every chunk's encoder inputs and noise under chunks/, "
-                                 "for offline replay (`probeflow-eval fidelity`, `calibrate`)")
+    videos: int = _field(
+        0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)"
+    )
+    record_chunks: bool = _field(
+        False,
+        "--record-chunks",
+        "store every chunk's encoder inputs and noise under chunks/, "
+        "for offline replay (`probeflow-eval fidelity`, `calibrate`)",
+    )
 
     def __post_init__(self) -> None:
         _fill_defaults(self)
@@ -80,11 +98,21 @@ class RunConfig:
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def resolve(cls, *, suite: str | None = None, tasks: str | Sequence[str] | None = None, policy: str | None = None,
-                solvers: Sequence[str | SolverChoice] | None = None, episodes: int | None = None,
-                seeds: str | Sequence[int] | None = None, max_steps: int | None = None,
-                n_action_steps: int | None = None, device: str | None = None, videos: int | None = None,
-                record_chunks: bool | None = None) -> RunConfig:
+    def resolve(
+        cls,
+        *,
+        suite: str | None = None,
+        tasks: str | Sequence[str] | None = None,
+        policy: str | None = None,
+        solvers: Sequence[str | SolverChoice] | None = None,
+        episodes: int | None = None,
+        seeds: str | Sequence[int] | None = None,
+        max_steps: int | None = None,
+        n_action_steps: int | None = None,
+        device: str | None = None,
+        videos: int | None = None,
+        record_chunks: bool | None = None,
+    ) -> RunConfig:
         """Raw values as a user gives them (comma lists, spec strings) -> a checked config; None is "not given",
         which takes the field's default.
 
@@ -92,9 +120,19 @@ class RunConfig:
         """
         from probeflow_eval.envs import get_suite
 
-        raw = dict(suite=suite, tasks=tasks, policy=policy, solvers=solvers, episodes=episodes, seeds=seeds,
-                   max_steps=max_steps, n_action_steps=n_action_steps, device=device, videos=videos,
-                   record_chunks=record_chunks)
+        raw = dict(
+            suite=suite,
+            tasks=tasks,
+            policy=policy,
+            solvers=solvers,
+            episodes=episodes,
+            seeds=seeds,
+            max_steps=max_steps,
+            n_action_steps=n_action_steps,
+            device=device,
+            videos=videos,
+            record_chunks=record_chunks,
+        )
         given = {k: v for k, v in raw.items() if v is not None}
         suite_obj = get_suite(given.get("suite", _DEFAULTS["suite"]))  # an unknown suite is named before anything else
         if isinstance(tasks, str):
@@ -125,8 +163,9 @@ class RunConfig:
         """
         named = sorted(k for k, v in (given or {}).items() if v is not None)
         if named:
-            raise ValueError("--config reruns a stored config; leave out the run flags given beside it "
-                             f"({', '.join(named)})")
+            raise ValueError(
+                f"--config reruns a stored config; leave out the run flags given beside it ({', '.join(named)})"
+            )
         try:
             data = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as err:
@@ -296,8 +335,10 @@ def _check_solvers(solvers: tuple[SolverChoice, ...]) -> None:
     seen: dict[str, str] = {}
     for choice in solvers:
         if choice.spec in seen:
-            raise ValueError(f"--solver {seen[choice.spec]} and --solver {choice.label} are the same solver "
-                             f"({choice.spec}); give each solver once")
+            raise ValueError(
+                f"--solver {seen[choice.spec]} and --solver {choice.label} are the same solver "
+                f"({choice.spec}); give each solver once"
+            )
         seen[choice.spec] = choice.label
 
 
@@ -309,14 +350,20 @@ def _check_against_suite_and_policy(c: RunConfig) -> None:
     policy = describe_policy(c.policy)
     policy.env_options_for(c.suite)  # a suite whose observations the policy cannot be fed is refused here
     if policy.suite is not None and policy.suite != c.suite:
-        raise ValueError(f"policy {c.policy!r} was trained on suite {policy.suite!r}, not {c.suite!r}; "
-                         f"pass --suite {policy.suite} or another --policy")
+        raise ValueError(
+            f"policy {c.policy!r} was trained on suite {policy.suite!r}, not {c.suite!r}; "
+            f"pass --suite {policy.suite} or another --policy"
+        )
     for task in c.tasks:
         suite.check_task(task)
     check_device(c.device)
     unknown = [t for t in c.tasks if policy.tasks and t not in policy.tasks]
     if unknown:
-        raise ValueError(f"policy {c.policy!r} was not trained on {', '.join(unknown)}; it knows: {', '.join(policy.tasks)}")
+        raise ValueError(
+            f"policy {c.policy!r} was not trained on {', '.join(unknown)}; it knows: {', '.join(policy.tasks)}"
+        )
     if c.n_action_steps is not None and (not is_int(c.n_action_steps) or not 1 <= c.n_action_steps <= policy.horizon):
-        raise ValueError(f"--n-action-steps must be an int in 1..{policy.horizon} (the policy's chunk length), "
-                         f"got {c.n_action_steps!r}")
+        raise ValueError(
+            f"--n-action-steps must be an int in 1..{policy.horizon} (the policy's chunk length), "
+            f"got {c.n_action_steps!r}"
+        )

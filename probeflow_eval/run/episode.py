@@ -51,9 +51,18 @@ def _mean(values: list[float]) -> float:
     return float(np.mean(values)) if values else math.nan
 
 
-def run_episode(env: Any, policy: Policy, *, suite: str, task: str, seed: int, episode: int, solver: str,
-                on_frame: Callable[[np.ndarray], None] | None = None,
-                should_stop: Callable[[], bool] | None = None) -> EpisodeRecord:
+def run_episode(
+    env: Any,
+    policy: Policy,
+    *,
+    suite: str,
+    task: str,
+    seed: int,
+    episode: int,
+    solver: str,
+    on_frame: Callable[[np.ndarray], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+) -> EpisodeRecord:
     """One episode. What its exceptions mean is ``probeflow_eval.errors``' rule: a :class:`PolicyFailure` is a
     counted failure (``failure`` says why), any other exception a machine error (``error``, in no rate).
 
@@ -92,19 +101,35 @@ def run_episode(env: Any, policy: Policy, *, suite: str, task: str, seed: int, e
         failure, success = f"{type(err).__name__}: {err}", False
     except Exception as err:  # noqa: BLE001 - a machine fault is recorded as an error, not an outcome
         error, success = f"{type(err).__name__}: {err}", False
-    return _record(policy.chunk_stats, suite=suite, task=task, seed=seed, episode=episode, solver=solver,
-                   success=success, env_steps=steps, env_ms=1e3 * env_time / max(steps, 1),
-                   wall_s=time.perf_counter() - started, error=error, failure=failure)
+    return _record(
+        policy.chunk_stats,
+        suite=suite,
+        task=task,
+        seed=seed,
+        episode=episode,
+        solver=solver,
+        success=success,
+        env_steps=steps,
+        env_ms=1e3 * env_time / max(steps, 1),
+        wall_s=time.perf_counter() - started,
+        error=error,
+        failure=failure,
+    )
 
 
 def _record(stats: list[ChunkStatsLike], **fields: Any) -> EpisodeRecord:
     return EpisodeRecord(
         chunks=len(stats),
-        nfe=_mean([s.nfe for s in stats]), steps=_mean([s.steps for s in stats]),
-        calls=_mean([s.calls for s in stats]), similarity=_mean([s.similarity for s in stats]),
-        encoder_ms=_mean([s.encoder_ms for s in stats]), solver_ms=_mean([s.solver_ms for s in stats]),
+        nfe=_mean([s.nfe for s in stats]),
+        steps=_mean([s.steps for s in stats]),
+        calls=_mean([s.calls for s in stats]),
+        similarity=_mean([s.similarity for s in stats]),
+        encoder_ms=_mean([s.encoder_ms for s in stats]),
+        solver_ms=_mean([s.solver_ms for s in stats]),
         total_ms=_mean([s.total_ms for s in stats]),
-        chunk_nfe=tuple(int(s.nfe) for s in stats), chunk_steps=tuple(int(s.steps) for s in stats),
-        chunk_calls=tuple(int(s.calls) for s in stats), chunk_similarity=tuple(float(s.similarity) for s in stats),
+        chunk_nfe=tuple(int(s.nfe) for s in stats),
+        chunk_steps=tuple(int(s.steps) for s in stats),
+        chunk_calls=tuple(int(s.calls) for s in stats),
+        chunk_similarity=tuple(float(s.similarity) for s in stats),
         **fields,
     )

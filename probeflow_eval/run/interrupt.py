@@ -47,8 +47,12 @@ class Interrupt:
         if self.signum is None:
             self.signum = signum
             self._event.set()
-            print(f"\n{signal.Signals(signum).name}: stopping after the episodes in flight are cancelled "
-                  "(again to stop at once)", file=sys.stderr, flush=True)
+            print(
+                f"\n{signal.Signals(signum).name}: stopping after the episodes in flight are cancelled "
+                "(again to stop at once)",
+                file=sys.stderr,
+                flush=True,
+            )
             return
         for callback in self._hard_stops:
             try:

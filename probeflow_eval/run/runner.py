@@ -32,8 +32,9 @@ class RunErrors(Exception):
         super().__init__(f"{count} episode(s) stopped on a machine error and are in no rate (first: {first})")
 
 
-def evaluate(config: RunConfig, out: str | Path, *, workers: int = 1, backend: str = "local",
-             progress: bool = True) -> list[SolverSummary]:
+def evaluate(
+    config: RunConfig, out: str | Path, *, workers: int = 1, backend: str = "local", progress: bool = True
+) -> list[SolverSummary]:
     """Run what ``out`` does not hold yet (resuming it); records are flushed as episodes end.
 
     With ``workers > 1`` units run in that many processes (spawned, one torch thread each); ``backend="ray"``
@@ -52,6 +53,7 @@ def evaluate(config: RunConfig, out: str | Path, *, workers: int = 1, backend: s
     elif worker is not None:
         worker.close()
     with RunDir.open(out, config) as run, Interrupt() as interrupt, _Progress(config, run, progress) as bar:
+
         def emit(rec: EpisodeRecord) -> None:
             run.append(rec)
             bar.update(rec)
@@ -84,8 +86,9 @@ def preflight(config: RunConfig, out: Path) -> Worker:
     except (ValueError, FileNotFoundError) as err:
         raise PreflightError(f"preflight ({stage}): {err}") from None
     except Exception as err:  # noqa: BLE001 - any failure here would fail every episode the same way
-        raise PreflightError(f"preflight ({stage}) failed, so no episode could run; nothing was written: "
-                             f"{type(err).__name__}: {err}") from None
+        raise PreflightError(
+            f"preflight ({stage}) failed, so no episode could run; nothing was written: {type(err).__name__}: {err}"
+        ) from None
     return worker
 
 
@@ -98,8 +101,13 @@ def _work_remains(config: RunConfig, out: Path) -> bool:
     except (OSError, ValueError):
         return True  # opening the directory will say what is wrong with it
     done: set[RecordKey] = {r.key() for r in records if not r.is_error}
-    return any((config.suite, t, s, e, spec) not in done for t in config.tasks for s in config.seeds
-               for e in range(config.episodes) for spec in config.specs)
+    return any(
+        (config.suite, t, s, e, spec) not in done
+        for t in config.tasks
+        for s in config.seeds
+        for e in range(config.episodes)
+        for spec in config.specs
+    )
 
 
 def _total(config: RunConfig) -> int:
@@ -115,8 +123,14 @@ class _Progress:
         self.labels = run.labels
         self.wins: Counter[str] = Counter()
         self.runs: Counter[str] = Counter()
-        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TextColumn("{task.fields[sr]}"), TimeRemainingColumn(), disable=not enabled)
+        self.bar = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[sr]}"),
+            TimeRemainingColumn(),
+            disable=not enabled,
+        )
         self.handle = self.bar.add_task("episodes", total=_total(config), completed=len(run.done), sr="")
 
     def update(self, rec: EpisodeRecord) -> None:

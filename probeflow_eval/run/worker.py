@@ -41,8 +41,11 @@ def make_units(config: RunConfig, done: set[RecordKey]) -> list[Unit]:
     units = []
     for task in config.tasks:
         for seed in config.seeds:
-            todo = tuple(e for e in range(config.episodes)
-                         if any((config.suite, task, seed, e, spec) not in done for spec in config.specs))
+            todo = tuple(
+                e
+                for e in range(config.episodes)
+                if any((config.suite, task, seed, e, spec) not in done for spec in config.specs)
+            )
             if todo:
                 units.append(Unit(task, seed, todo))
     return units
@@ -51,8 +54,11 @@ def make_units(config: RunConfig, done: set[RecordKey]) -> list[Unit]:
 def errored_records(config: RunConfig, unit: Unit, done: Iterable[RecordKey], error: str) -> list[EpisodeRecord]:
     """Records for every episode of ``unit`` not in ``done``: errors (no outcome, rerun on resume), with the reason."""
     done = set(done)
-    return [EpisodeRecord.errored(suite=s, task=t, seed=seed, episode=e, solver=spec, error=error)
-            for s, t, seed, e, spec in unit.keys(config) if (s, t, seed, e, spec) not in done]
+    return [
+        EpisodeRecord.errored(suite=s, task=t, seed=seed, episode=e, solver=spec, error=error)
+        for s, t, seed, e, spec in unit.keys(config)
+        if (s, t, seed, e, spec) not in done
+    ]
 
 
 class Worker:
@@ -65,8 +71,13 @@ class Worker:
         set_single_thread()
         self.config = config
         self.env_options = describe_policy(config.policy).env_options_for(config.suite)  # cameras it must see
-        self.policy = load_policy(config.policy, solver=config.solvers[0].solver, device=config.device,
-                                  n_action_steps=config.n_action_steps, suite=config.suite)
+        self.policy = load_policy(
+            config.policy,
+            solver=config.solvers[0].solver,
+            device=config.device,
+            n_action_steps=config.n_action_steps,
+            suite=config.suite,
+        )
         self.policy.warmup()
         self.envs: dict[tuple[str, bool], Any] = {}
         self.video_dir = run_dir / "videos" if run_dir is not None and config.videos else None
@@ -79,11 +90,14 @@ class Worker:
 
         if (task, video) not in self.envs:
             extra = {"render_mode": "rgb_array"} if video else {}
-            self.envs[task, video] = make_env(self.config.suite, task, max_episode_steps=self.config.max_steps,
-                                              **self.env_options, **extra)
+            self.envs[task, video] = make_env(
+                self.config.suite, task, max_episode_steps=self.config.max_steps, **self.env_options, **extra
+            )
         return self.envs[task, video]
 
-    def run(self, unit: Unit, done: frozenset[RecordKey], emit: Emit, should_stop: Callable[[], bool] = lambda: False) -> None:
+    def run(
+        self, unit: Unit, done: frozenset[RecordKey], emit: Emit, should_stop: Callable[[], bool] = lambda: False
+    ) -> None:
         """Every (episode, solver) of ``unit`` not in ``done``; raises EpisodeCancelled when told to stop."""
         c = self.config
         for episode in unit.episodes:
@@ -102,10 +116,25 @@ class Worker:
         try:
             env = self._env(unit.task, video)
         except Exception as err:  # noqa: BLE001 - an env that cannot be built is a machine error, not an outcome
-            return EpisodeRecord.errored(suite=c.suite, task=unit.task, seed=unit.seed, episode=episode,
-                                         solver=choice.spec, error=f"building the env: {type(err).__name__}: {err}")
-        rec = run_episode(env, self.policy, suite=c.suite, task=unit.task, seed=unit.seed, episode=episode,
-                          solver=choice.spec, on_frame=frames.append if video else None, should_stop=should_stop)
+            return EpisodeRecord.errored(
+                suite=c.suite,
+                task=unit.task,
+                seed=unit.seed,
+                episode=episode,
+                solver=choice.spec,
+                error=f"building the env: {type(err).__name__}: {err}",
+            )
+        rec = run_episode(
+            env,
+            self.policy,
+            suite=c.suite,
+            task=unit.task,
+            seed=unit.seed,
+            episode=episode,
+            solver=choice.spec,
+            on_frame=frames.append if video else None,
+            should_stop=should_stop,
+        )
         try:
             if video:
                 from probeflow_eval.video import write_video
@@ -117,9 +146,15 @@ class Worker:
 
                 write_chunks(self.chunk_dir, rec.key(), self.policy.recorded_inputs)
         except OSError as err:  # a full disk: the episode's files are missing, so it has no usable record
-            return EpisodeRecord.errored(suite=c.suite, task=unit.task, seed=unit.seed, episode=episode,
-                                         solver=choice.spec, wall_s=rec.wall_s,
-                                         error=f"writing its files: {type(err).__name__}: {err}")
+            return EpisodeRecord.errored(
+                suite=c.suite,
+                task=unit.task,
+                seed=unit.seed,
+                episode=episode,
+                solver=choice.spec,
+                wall_s=rec.wall_s,
+                error=f"writing its files: {type(err).__name__}: {err}",
+            )
         return rec
 
     def close(self) -> None:

@@ -15,18 +15,18 @@ import line below.
 
 from probeflow_eval.solvers._base import NonFiniteVelocityError, OptionInfo, Solver, SolverOutput, Velocity
 from probeflow_eval.solvers._registry import SOLVERS, list_solvers, make_solver, parse_spec, register_solver
+from probeflow_eval.solvers.ab2 import AB2Solver
+from probeflow_eval.solvers.dense_jump import DenseJumpSolver
 
 # Registration happens on import; one line per solver.
 from probeflow_eval.solvers.euler import EulerSolver
 from probeflow_eval.solvers.heun import HeunSolver
 from probeflow_eval.solvers.midpoint import MidpointSolver
-from probeflow_eval.solvers.rk4 import RK4Solver
-from probeflow_eval.solvers.ab2 import AB2Solver
-from probeflow_eval.solvers.rk45 import RK45Solver
-from probeflow_eval.solvers.probeflow import ProbeFlowSolver
 from probeflow_eval.solvers.probe_table import ProbeTableSolver
+from probeflow_eval.solvers.probeflow import ProbeFlowSolver
+from probeflow_eval.solvers.rk4 import RK4Solver
+from probeflow_eval.solvers.rk45 import RK45Solver
 from probeflow_eval.solvers.schedule import ScheduleSolver
-from probeflow_eval.solvers.dense_jump import DenseJumpSolver
 
 __all__ = [
     "SOLVERS",

@@ -127,7 +127,9 @@ class Solver(abc.ABC):
         v = velocity(x, t, cond)
         if not isinstance(v, torch.Tensor) or v.shape != x.shape:
             got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
-            raise ValueError(f"{self.name}: velocity(x, t, cond) must return a tensor shaped like x {tuple(x.shape)}, got {got}")
+            raise ValueError(
+                f"{self.name}: velocity(x, t, cond) must return a tensor shaped like x {tuple(x.shape)}, got {got}"
+            )
         return v
 
     @staticmethod

@@ -7,7 +7,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require, require_steps
+from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require_steps
 
 
 @dataclasses.dataclass(frozen=True)

@@ -5,7 +5,7 @@ from typing import Any
 
 import torch
 
-from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require, require_steps
+from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, option, require_steps
 from probeflow_eval.solvers._registry import register_solver
 
 

@@ -23,7 +23,9 @@ class ProbeTableSolver(ProbeMixin, Solver):
     s: tuple[float, ...] = option((0.98, 0.995), "S thresholds, '/'-separated, strictly increasing, in (-1, 1]")
     n: tuple[int, ...] = option((10, 4, 2), "steps per S band, one more than the thresholds, non-increasing, each >= 2")
     probe_dt: float = option(0.5, "length of the Euler probe step, in (0, 1)")
-    batch: str = option("per_sample", "per_sample: each sample its own N; min: one N for all, from the batch's smallest S")
+    batch: str = option(
+        "per_sample", "per_sample: each sample its own N; min: one N for all, from the batch's smallest S"
+    )
 
     #: N == n_min finishes from the probe (two evaluations: with probe_dt = 0.5 that is exactly Euler-2)
     n_min = 2
@@ -32,12 +34,17 @@ class ProbeTableSolver(ProbeMixin, Solver):
         require(len(self.s) >= 1, self.name, "s must list at least one threshold", self.s)
         require(all(-1 < v <= 1 for v in self.s), self.name, "s thresholds must be in (-1, 1]", self.s)
         require(all(a < b for a, b in zip(self.s, self.s[1:])), self.name, "s must strictly increase", self.s)
-        require(len(self.n) == len(self.s) + 1, self.name, f"n must list len(s) + 1 = {len(self.s) + 1} step counts",
-                self.n)
+        require(
+            len(self.n) == len(self.s) + 1, self.name, f"n must list len(s) + 1 = {len(self.s) + 1} step counts", self.n
+        )
         require(all(k >= 2 for k in self.n), self.name, "every n must be >= 2 (the probe already costs two)", self.n)
         require(max(self.n) <= MAX_STEPS, self.name, f"every n must be <= {MAX_STEPS}", self.n)
-        require(all(a >= b for a, b in zip(self.n, self.n[1:])), self.name,
-                "n must not increase with S (a straighter field never gets more steps)", self.n)
+        require(
+            all(a >= b for a, b in zip(self.n, self.n[1:])),
+            self.name,
+            "n must not increase with S (a straighter field never gets more steps)",
+            self.n,
+        )
         require(0 < self.probe_dt < 1, self.name, "probe_dt must be in (0, 1)", self.probe_dt)
         require(self.batch in ("per_sample", "min"), self.name, "batch must be 'per_sample' or 'min'", self.batch)
 

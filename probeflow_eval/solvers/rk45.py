@@ -5,9 +5,18 @@ from typing import Any
 
 import torch
 from torchdiffeq import odeint  # imported here, not lazily: a first import under inference_mode makes its
-# tableau tensors inference tensors, which later breaks gradient-enabled solves
 
-from probeflow_eval.solvers._base import Solver, SolverOutput, Velocity, checked_velocity, MAX_STEPS, option, require, time_dtype
+# tableau tensors inference tensors, which later breaks gradient-enabled solves
+from probeflow_eval.solvers._base import (
+    MAX_STEPS,
+    Solver,
+    SolverOutput,
+    Velocity,
+    checked_velocity,
+    option,
+    require,
+    time_dtype,
+)
 from probeflow_eval.solvers._registry import register_solver
 
 
@@ -49,15 +58,21 @@ class RK45Solver(Solver):
     def __post_init__(self) -> None:
         require(self.rtol > 0, self.name, "rtol must be > 0", self.rtol)
         require(self.atol > 0, self.name, "atol must be > 0", self.atol)
-        require(1 <= self.max_steps <= 100 * MAX_STEPS, self.name, f"max_steps must be in 1..{100 * MAX_STEPS}",
-                self.max_steps)
+        require(
+            1 <= self.max_steps <= 100 * MAX_STEPS,
+            self.name,
+            f"max_steps must be in 1..{100 * MAX_STEPS}",
+            self.max_steps,
+        )
 
     def _solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
         if not self.per_sample:
             return self._solve_shared(velocity, x0, cond)
         from probeflow_eval import _tree
 
-        outs = [self._solve_shared(velocity, x0[i : i + 1], _tree.take(cond, torch.tensor([i]))) for i in range(x0.shape[0])]
+        outs = [
+            self._solve_shared(velocity, x0[i : i + 1], _tree.take(cond, torch.tensor([i]))) for i in range(x0.shape[0])
+        ]
         return SolverOutput(
             x1=torch.cat([o.x1 for o in outs]),
             nfe=torch.cat([o.nfe for o in outs]),
@@ -75,5 +90,7 @@ class RK45Solver(Solver):
         try:
             x1 = odeint(field, x0, t, rtol=self.rtol, atol=self.atol, method="dopri5", options=options)[-1]
         except AssertionError as err:  # torchdiffeq reports step-size trouble with assert
-            raise RuntimeError(f"{self.name}: the adaptive solve failed ({err}); loosen rtol/atol or raise max_steps") from None
+            raise RuntimeError(
+                f"{self.name}: the adaptive solve failed ({err}); loosen rtol/atol or raise max_steps"
+            ) from None
         return self._fixed(x1, nfe=field.calls, steps=field.accepted, calls=field.calls)

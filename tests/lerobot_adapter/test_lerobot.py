@@ -37,9 +37,13 @@ def observations(policy, n, seed=0):
     """``n`` random LIBERO-shaped observations (state wider than the 8 proprio dims, as the env's is)."""
     rng = np.random.default_rng(seed)
     size = policy.model.feed.image_size
-    return [{"state": rng.normal(size=20).astype(np.float32),
-             **{cam: rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _, cam in policy.model.feed.cameras}}
-            for _ in range(n)]
+    return [
+        {
+            "state": rng.normal(size=20).astype(np.float32),
+            **{cam: rng.integers(0, 256, (*size, 3), dtype=np.uint8) for _, cam in policy.model.feed.cameras},
+        }
+        for _ in range(n)
+    ]
 
 
 def lerobot_batch(policy, obs_list, task=TASK):
@@ -82,7 +86,9 @@ def test_batched_chunks_equal_lerobots_batched_sampler(kind, checkpoints):
     ours = policy.predict_chunk({key: np.stack([o[key] for o in obs]) for key in obs[0]})
     x0 = torch.randn((3, policy.horizon, policy.action_dim), generator=torch.Generator().manual_seed(9))
     with torch.inference_mode():
-        theirs = policy.model.postprocessor(policy.model.policy.predict_action_chunk(lerobot_batch(policy, obs), noise=x0))
+        theirs = policy.model.postprocessor(
+            policy.model.policy.predict_action_chunk(lerobot_batch(policy, obs), noise=x0)
+        )
     assert ours.shape == (3, policy.horizon, 7)
     diff = np.abs(ours - theirs.numpy()).max()
     print(f"\n{kind}: B=3 chunk vs LeRobot's predict_action_chunk: {diff:.2e}")
@@ -116,8 +122,10 @@ def test_batched_probeflow_with_mixed_n_equals_per_sample_solves(kind, checkpoin
 def test_checkpoint_saved_again_and_reloaded_gives_identical_actions(kind, checkpoints, tmp_path):
     policy = load(kind, checkpoints[kind], solver="probeflow")
     again = tmp_path / kind
-    shutil.copytree(checkpoints[kind] / ("backbone_clip" if kind == "multi_task_dit" else "backbone"),
-                    again / ("backbone_clip" if kind == "multi_task_dit" else "backbone"))
+    shutil.copytree(
+        checkpoints[kind] / ("backbone_clip" if kind == "multi_task_dit" else "backbone"),
+        again / ("backbone_clip" if kind == "multi_task_dit" else "backbone"),
+    )
     for part in (policy.model.policy, policy.model.preprocessor, policy.model.postprocessor):
         part.save_pretrained(again)
     reloaded = load(kind, again, solver="probeflow")
@@ -173,27 +181,59 @@ def _one_line_exit_2(res, *needles):
 def test_bad_checkpoints_and_unfeedable_suites_exit_2_with_one_line(checkpoints, tmp_path):
     out = ["--out", str(tmp_path / "run")]
     act = _edited(checkpoints["smolvla"], tmp_path / "a", lambda c: c.update(type="act"))
-    _one_line_exit_2(_run(["--suite", SUITE, "--policy", f"lerobot:{act}", *out]), "'act' policy", "not a flow-matching")
+    _one_line_exit_2(
+        _run(["--suite", SUITE, "--policy", f"lerobot:{act}", *out]), "'act' policy", "not a flow-matching"
+    )
     diffusion = _edited(checkpoints["multi_task_dit"], tmp_path / "d", lambda c: c.update(objective="diffusion"))
     _one_line_exit_2(_run(["--suite", SUITE, "--policy", f"lerobot:{diffusion}", *out]), "objective='diffusion'")
-    top = _edited(checkpoints["smolvla"], tmp_path / "t",
-                  lambda c: c["input_features"].update({"observation.images.top": c["input_features"].pop("observation.images.image2")}))
-    _one_line_exit_2(_run(["--suite", SUITE, "--policy", f"lerobot:{top}", *out]), "no camera there", "observation.images.top")
-    _one_line_exit_2(_run(["--suite", "metaworld_mt50", "--tasks", "reach-v3", "--policy", f"lerobot:{checkpoints['smolvla']}", *out]),
-                     "cannot be fed metaworld_mt50", "shape [4]")
+    top = _edited(
+        checkpoints["smolvla"],
+        tmp_path / "t",
+        lambda c: c["input_features"].update(
+            {"observation.images.top": c["input_features"].pop("observation.images.image2")}
+        ),
+    )
+    _one_line_exit_2(
+        _run(["--suite", SUITE, "--policy", f"lerobot:{top}", *out]), "no camera there", "observation.images.top"
+    )
+    _one_line_exit_2(
+        _run(
+            ["--suite", "metaworld_mt50", "--tasks", "reach-v3", "--policy", f"lerobot:{checkpoints['smolvla']}", *out]
+        ),
+        "cannot be fed metaworld_mt50",
+        "shape [4]",
+    )
     _one_line_exit_2(_run(["--suite", SUITE, "--policy", f"lerobot:{tmp_path / 'nothing'}", *out]), "neither a LeRobot")
     ours = policies_dir() / "libero_object_scripted"  # this project's checkpoint format, not LeRobot's
     _one_line_exit_2(_run(["--suite", SUITE, "--policy", f"lerobot:{ours}", *out]), "names no LeRobot policy type")
-    _one_line_exit_2(_run(["--suite", SUITE, "--policy", "lerobot:nobody/no_such_policy", *out]), "cannot fetch config.json")
-    _one_line_exit_2(_run(["--suite", SUITE, "--n-action-steps", "9", "--policy", f"lerobot:{checkpoints['smolvla']}", *out]),
-                     "--n-action-steps must be an int in 1..8")
+    _one_line_exit_2(
+        _run(["--suite", SUITE, "--policy", "lerobot:nobody/no_such_policy", *out]), "cannot fetch config.json"
+    )
+    _one_line_exit_2(
+        _run(["--suite", SUITE, "--n-action-steps", "9", "--policy", f"lerobot:{checkpoints['smolvla']}", *out]),
+        "--n-action-steps must be an int in 1..8",
+    )
     assert not (tmp_path / "run").exists()
 
 
 def _closed_loop(tmp_path, suite, task, policy):
     out = tmp_path / suite
-    res = _run(["--suite", suite, "--tasks", task, "--policy", f"lerobot:{policy}", "--solver", "probeflow",
-                "--max-steps", "24", "--out", str(out)])
+    res = _run(
+        [
+            "--suite",
+            suite,
+            "--tasks",
+            task,
+            "--policy",
+            f"lerobot:{policy}",
+            "--solver",
+            "probeflow",
+            "--max-steps",
+            "24",
+            "--out",
+            str(out),
+        ]
+    )
     assert res.exit_code == 0, res.output
     records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["solver"] for r in records) == sorted(["euler:n=10", make_solver("probeflow").spec])

@@ -25,7 +25,6 @@ import pickle
 import queue
 import re
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from probeflow_eval._io import OutputError, check_output_dir, make_dir, refuse_link, write_text
+from probeflow_eval._process import die_with_parent, listen
 from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
 from probeflow_eval.experts import EXPERT_STYLES, make_expert
 
@@ -558,9 +558,9 @@ def _serve(conn: Any, config: CollectConfig, out: Path, parent: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the whole group: the parent decides
     signal.signal(signal.SIGTERM, lambda *_: stop.set())  # a SIGTERM to the group: cancel, never stop mid-write
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)  # the parent blocked them while starting this process
-    _die_with_parent(parent)
+    die_with_parent(parent)
     inbox: queue.Queue = queue.Queue()
-    threading.Thread(target=_listen, args=(conn, inbox, stop), daemon=True, name="parent-watch").start()
+    threading.Thread(target=listen, args=(conn, inbox, stop, ("stop",)), daemon=True, name="parent-watch").start()
     while (msg := inbox.get())[0] == "task":
         try:
             demos = collect_task(config, msg[1], should_stop=stop.is_set)
@@ -570,33 +570,3 @@ def _serve(conn: Any, config: CollectConfig, out: Path, parent: int) -> None:
         except Exception as err:  # noqa: BLE001 - raised again in the parent, through the CLI's error boundary
             conn.send(("error", *_pickle_error(err)))
             return
-
-
-# The two below are ``probeflow_eval.run.worker``'s, not imported from there: that module pulls in torch, which a
-# collect worker never needs (it would add seconds to every worker's start).
-def _listen(conn: Any, inbox: queue.Queue, stop: threading.Event) -> None:
-    """Read the parent's messages; its end-of-file means the parent is gone, so this process goes too."""
-    try:
-        while True:
-            msg = conn.recv()
-            if msg[0] == "stop":
-                stop.set()
-                inbox.put(("stop",))
-                return
-            inbox.put(msg)
-    except (EOFError, OSError):
-        os._exit(1)
-
-
-def _die_with_parent(parent: int) -> None:
-    """Linux: the kernel SIGKILLs this process when its parent dies, even mid-computation (best effort)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            PR_SET_PDEATHSIG = 1
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent:  # the parent died before the death signal was armed
-        os._exit(1)

@@ -139,7 +139,6 @@ def _markdown(
     figures: list[tuple[str, Path]],
     notes: list[str],
 ) -> str:
-    m0 = manifests[0]
     command = command_line(
         "report markdown",
         [("--out", out), ("--title", None if title == DEFAULT_TITLE else title), ("--fidelity", fidelity)],
@@ -150,11 +149,7 @@ def _markdown(
     lines = [
         f"# {title}",
         "",
-        f"Policy `{m0['config']['policy']}` on `{m0['config']['suite']}`; "
-        f"{len({r.task for r in records})} task(s), seeds {sorted({r.seed for r in records})}, "
-        f"{len(records)} episodes. Success is mean ± std over seeds (each seed's rate pools its tasks and "
-        "episodes); the 95% interval is Wilson's on all episodes pooled. Steps, NFE and latencies are means per "
-        "action chunk (one chunk = one encoder pass + one solve).",
+        _intro(manifests[0], records),
         "",
         markdown_table(summaries),
         "",
@@ -179,6 +174,32 @@ def _markdown(
         *[f"![{name}]({path.name})" for name, path in figures],
         *([""] + notes if notes else []),
         "",
+        *_provenance(manifests, command),
+    ]
+    return "\n".join(lines)
+
+
+def _intro(m0: dict[str, Any], records: list[EpisodeRecord]) -> str:
+    errors = sum(r.is_error for r in records)
+    counted = (
+        f"{len(records)} episodes"
+        if not errors
+        else (
+            f"{len(records) - errors} episodes with an outcome and {errors} stopped by a machine error (in no rate; "
+            "rerun the run's command to retry them)"
+        )
+    )
+    return (
+        f"Policy `{m0['config']['policy']}` on `{m0['config']['suite']}`; "
+        f"{len({r.task for r in records})} task(s), seeds {sorted({r.seed for r in records})}, "
+        f"{counted}. Success is mean ± std over seeds (each seed's rate pools its tasks and "
+        "episodes); the 95% interval is Wilson's on all episodes pooled. Steps, NFE and latencies are means per "
+        "action chunk (one chunk = one encoder pass + one solve)."
+    )
+
+
+def _provenance(manifests: list[dict[str, Any]], command: str) -> list[str]:
+    return [
         "## Provenance",
         "",
         *[
@@ -190,7 +211,6 @@ def _markdown(
         f"- report: `{command}`",
         "",
     ]
-    return "\n".join(lines)
 
 
 def _partition(suite: str) -> dict[str, list[str]]:

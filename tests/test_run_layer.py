@@ -292,9 +292,13 @@ def test_no_import_cycle_in_the_package():
 
 
 def test_package_functions_are_short():
+    """No function body (docstring included) over 60 lines anywhere in the package. The signature is left out:
+    a Typer command declares each of its flags there, one per line once formatted, and that is no logic."""
     long = []
     for path in PACKAGE.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 60:
-                long.append(f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                body = node.end_lineno - node.body[0].lineno + 1
+                if body > 60:
+                    long.append(f"{path.name}:{node.name} ({body} lines)")
     assert not long, long

@@ -12,7 +12,9 @@ import dataclasses
 import importlib
 from collections.abc import Callable
 from types import ModuleType
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
 
 from probeflow_eval.envs._options import EnvOptions, check_seed
 from probeflow_eval.registry import Registry, unknown_message
@@ -22,6 +24,15 @@ if TYPE_CHECKING:
 
 #: The selection that means every task of a suite.
 ALL = "all"
+
+
+class BaseExpert(Protocol):
+    """A suite's own scripted expert (MetaWorld's policies, :mod:`probeflow_eval.experts.libero`): state -> action.
+
+    Declared here, beside the suites whose experts implement it, so envs and experts both reach it downward.
+    """
+
+    def get_action(self, state: np.ndarray) -> np.ndarray: ...
 
 
 class MissingDependencyError(ImportError):

@@ -11,17 +11,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from probeflow_eval.envs._options import EnvOptions, check_seed, option
-from probeflow_eval.envs._suite import Suite, import_optional
-
-if TYPE_CHECKING:
-    from probeflow_eval.experts import BaseExpert
+from probeflow_eval.envs._suite import BaseExpert, Suite, import_optional
 
 EXTRA = "metaworld"
 

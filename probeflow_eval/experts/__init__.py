@@ -41,16 +41,11 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from probeflow_eval.envs._suite import BaseExpert
 from probeflow_eval.registry import Registry
 
 if TYPE_CHECKING:
     import gymnasium
-
-
-class BaseExpert(Protocol):
-    """A suite's own scripted expert (MetaWorld's policies, :mod:`probeflow_eval.experts.libero`): state -> action."""
-
-    def get_action(self, state: np.ndarray) -> np.ndarray: ...
 
 
 class Expert(Protocol):

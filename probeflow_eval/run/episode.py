@@ -7,6 +7,7 @@ difference between solvers comes from the solver alone.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -70,37 +71,19 @@ def run_episode(
     ``should_stop`` is polled before every step and by the policy between velocity calls; when it says yes
     the episode raises :class:`EpisodeCancelled`.
     """
-    scene = episode_seed(seed, episode)
-    started = time.perf_counter()
-    env_time, steps, success, error, failure = 0.0, 0, False, None, None
+    scene, name = episode_seed(seed, episode), f"{task} seed {seed} episode {episode} under {solver}"
+    started, tally, error, failure = time.perf_counter(), _Tally(), None, None
     if should_stop is not None and hasattr(policy, "should_stop"):
         policy.should_stop = should_stop  # a long solve (RK45 on a VLA, many steps) is cancelled mid-chunk too
     try:
         policy.reset(seed=scene, task=task)
-        obs, info = env.reset(seed=scene)
-        if on_frame is not None:
-            on_frame(env.render())
-        while True:
-            if should_stop is not None and should_stop():
-                raise EpisodeCancelled(f"{task} seed {seed} episode {episode} under {solver}")
-            action = policy.act(obs)
-            t0 = time.perf_counter()
-            obs, _, terminated, truncated, info = env.step(action)
-            env_time += time.perf_counter() - t0
-            steps += 1
-            if on_frame is not None:
-                on_frame(env.render())
-            success = success or bool(info.get("is_success", False))
-            if not np.all(np.isfinite(obs["state"])):
-                raise SimulationDiverged(f"the simulator returned a non-finite state at step {steps}")
-            if terminated or truncated:
-                break
+        _roll(env, policy, tally, scene, name, on_frame, should_stop)
     except Cancelled as err:
-        raise EpisodeCancelled(f"{task} seed {seed} episode {episode} under {solver}") from err
+        raise EpisodeCancelled(name) from err
     except PolicyFailure as err:  # the policy's doing: a counted failure, with the reason
-        failure, success = f"{type(err).__name__}: {err}", False
+        failure, tally.success = f"{type(err).__name__}: {err}", False
     except Exception as err:  # noqa: BLE001 - a machine fault is recorded as an error, not an outcome
-        error, success = f"{type(err).__name__}: {err}", False
+        error, tally.success = f"{type(err).__name__}: {err}", False
     return _record(
         policy.chunk_stats,
         suite=suite,
@@ -108,13 +91,52 @@ def run_episode(
         seed=seed,
         episode=episode,
         solver=solver,
-        success=success,
-        env_steps=steps,
-        env_ms=1e3 * env_time / max(steps, 1),
+        success=tally.success,
+        env_steps=tally.steps,
+        env_ms=1e3 * tally.env_time / max(tally.steps, 1),
         wall_s=time.perf_counter() - started,
         error=error,
         failure=failure,
     )
+
+
+@dataclasses.dataclass
+class _Tally:
+    """What an episode got to before it ended or raised."""
+
+    steps: int = 0
+    success: bool = False
+    env_time: float = 0.0
+
+
+def _roll(
+    env: Any,
+    policy: Policy,
+    tally: _Tally,
+    scene: int,
+    name: str,
+    on_frame: Callable[[np.ndarray], None] | None,
+    should_stop: Callable[[], bool] | None,
+) -> None:
+    """Reset and step until the episode ends, counting into ``tally``; raises what the env or policy raise."""
+    obs, info = env.reset(seed=scene)
+    if on_frame is not None:
+        on_frame(env.render())
+    while True:
+        if should_stop is not None and should_stop():
+            raise EpisodeCancelled(name)
+        action = policy.act(obs)
+        t0 = time.perf_counter()
+        obs, _, terminated, truncated, info = env.step(action)
+        tally.env_time += time.perf_counter() - t0
+        tally.steps += 1
+        if on_frame is not None:
+            on_frame(env.render())
+        tally.success = tally.success or bool(info.get("is_success", False))
+        if not np.all(np.isfinite(obs["state"])):
+            raise SimulationDiverged(f"the simulator returned a non-finite state at step {tally.steps}")
+        if terminated or truncated:
+            return
 
 
 def _record(stats: list[ChunkStatsLike], **fields: Any) -> EpisodeRecord:

@@ -9,7 +9,6 @@ outlives its run.
 from __future__ import annotations
 
 import dataclasses
-import os
 import queue
 import signal
 import sys
@@ -18,6 +17,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from probeflow_eval._process import die_with_parent, listen
 from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig
 
@@ -171,10 +171,10 @@ def serve(conn: Any, config: RunConfig, run_dir: Path | None, parent: int) -> No
     from probeflow_eval.run.episode import EpisodeCancelled
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the whole group: the parent decides
-    _die_with_parent(parent)
+    die_with_parent(parent)
     inbox: queue.Queue = queue.Queue()
     stop = threading.Event()
-    threading.Thread(target=_listen, args=(conn, inbox, stop), daemon=True, name="parent-watch").start()
+    threading.Thread(target=listen, args=(conn, inbox, stop, ("exit",)), daemon=True, name="parent-watch").start()
     try:
         worker = Worker(config, run_dir)
         while (msg := inbox.get())[0] == "unit":
@@ -187,31 +187,3 @@ def serve(conn: Any, config: RunConfig, run_dir: Path | None, parent: int) -> No
     except Exception as err:  # noqa: BLE001 - reported to the parent, which retries the unit once
         conn.send(("error", f"{type(err).__name__}: {err}"))
         sys.exit(1)
-
-
-def _listen(conn: Any, inbox: queue.Queue, stop: threading.Event) -> None:
-    """Read the parent's messages; its end-of-file means the parent is gone, so this process goes too."""
-    try:
-        while True:
-            msg = conn.recv()
-            if msg[0] == "stop":
-                stop.set()
-                inbox.put(("exit",))
-                return
-            inbox.put(msg)
-    except (EOFError, OSError):
-        os._exit(1)
-
-
-def _die_with_parent(parent: int) -> None:
-    """Linux: the kernel SIGKILLs this process when its parent dies, even mid-computation (best effort)."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            PR_SET_PDEATHSIG = 1
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent:  # the parent died before the death signal was armed
-        os._exit(1)

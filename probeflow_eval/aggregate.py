@@ -110,13 +110,13 @@ def _summary(solver: str, label: str, recs: list[EpisodeRecord], errors: int = 0
         encoder_ms=_weighted(recs, "encoder_ms"),
         solver_ms=_weighted(recs, "solver_ms"),
         total_ms=_weighted(recs, "total_ms"),
-        solver_ms_p50=_pct(solver_ms, 50),
-        solver_ms_p95=_pct(solver_ms, 95),
-        total_ms_p50=_pct(total_ms, 50),
-        total_ms_p95=_pct(total_ms, 95),
-        similarity_p5=_quantile(sims, 0.05),
-        similarity_p50=_quantile(sims, 0.5),
-        similarity_p95=_quantile(sims, 0.95),
+        solver_ms_p50=quantile(solver_ms, 0.5),
+        solver_ms_p95=quantile(solver_ms, 0.95),
+        total_ms_p50=quantile(total_ms, 0.5),
+        total_ms_p95=quantile(total_ms, 0.95),
+        similarity_p5=_order_statistic(sims, 0.05),
+        similarity_p50=_order_statistic(sims, 0.5),
+        similarity_p95=_order_statistic(sims, 0.95),
         probed_chunks=len(sims),
         step_share={n: c / len(steps) for n, c in sorted(Counter(steps).items())} if steps else {},
         per_task={t: float(np.mean(v)) for t, v in sorted(by_task.items())},
@@ -134,12 +134,15 @@ def _weighted(records: list[EpisodeRecord], key: str) -> float:
     return sum(v * c for v, c in pairs) / den if den else math.nan
 
 
-def _pct(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else math.nan
+def quantile(values: Sequence[float] | np.ndarray, q: float) -> float:
+    """The interpolated ``q`` quantile (``q`` in [0, 1]; numpy's linear rule), NaN for no values. The one
+    quantile of the project's statistics (latency percentiles here, chunk-error quantiles in fidelity)."""
+    return float(np.quantile(values, q)) if len(values) else math.nan
 
 
-def _quantile(ordered: list[float], p: float) -> float:
-    """The order statistic at ``floor(p * n)`` (what the committed reports print)."""
+def _order_statistic(ordered: list[float], p: float) -> float:
+    """The sorted value at ``floor(p * n)``, no interpolation: how the probe similarity S quantiles have been
+    reported since the first committed reports (switching to :func:`quantile` would change their numbers)."""
     return ordered[min(len(ordered) - 1, int(p * len(ordered)))] if ordered else math.nan
 
 

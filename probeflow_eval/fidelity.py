@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from probeflow_eval._io import OutputError, check_outputs, make_dir, write_bytes, write_text
+from probeflow_eval.aggregate import quantile
 from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.run.chunks import CHUNKS, ChunkSet, read_chunk_files, with_chunks
 from probeflow_eval.run.config import SolverChoice, _check_solvers, canonical_spec
@@ -129,10 +130,6 @@ def oracle(errors: np.ndarray, tolerance: float) -> Oracle:
     steps = np.where(met, ok.argmax(axis=0) + 1, errors.shape[0] + 1)
     with_probe = np.where(steps <= 2, 2, steps + 1)
     return Oracle(tolerance, float(steps.mean()), float(with_probe.mean()), float(1 - met.mean()), steps)
-
-
-def _quantile(values: np.ndarray, q: float) -> float:
-    return float(np.quantile(values, q)) if len(values) else math.nan
 
 
 def unique_seeds(seeds: Sequence[int] | None, flag: str = "--seeds") -> list[int] | None:
@@ -266,8 +263,8 @@ def fidelity(
                 len(err),
                 float(nfe.double().mean()),
                 float(err.mean()),
-                _quantile(err, 0.5),
-                _quantile(err, 0.95),
+                quantile(err, 0.5),
+                quantile(err, 0.95),
                 float((err > tolerance).mean()),
                 ms,
             )

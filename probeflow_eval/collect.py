@@ -35,6 +35,7 @@ import numpy as np
 
 from probeflow_eval._io import OutputError, check_output_dir, make_dir, refuse_link, write_text
 from probeflow_eval._process import die_with_parent, listen
+from probeflow_eval._progress import progress_bar
 from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
 from probeflow_eval.experts import EXPERT_STYLES, make_expert
 
@@ -383,17 +384,8 @@ class _Bar:
     """The progress display: a bar per task when collecting here, one for all tasks with workers."""
 
     def __init__(self, config: CollectConfig, journal: _Journal, enabled: bool) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
         self.config, self.kept = config, len(journal.done)
-        self.progress = Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[sr]}"),
-            TimeRemainingColumn(),
-            disable=not enabled,
-        )
+        self.progress = progress_bar(enabled)
         self.overall: Any = None
 
     def __enter__(self) -> _Bar:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
+from probeflow_eval._progress import progress_bar
 from probeflow_eval.aggregate import SolverSummary, summarize
 from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.backends import SerialBackend, make_backend
@@ -118,19 +119,10 @@ class _Progress:
     """A rich progress bar with the running success rate per solver."""
 
     def __init__(self, config: RunConfig, run: RunDir, enabled: bool) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
         self.labels = run.labels
         self.wins: Counter[str] = Counter()
         self.runs: Counter[str] = Counter()
-        self.bar = Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[sr]}"),
-            TimeRemainingColumn(),
-            disable=not enabled,
-        )
+        self.bar = progress_bar(enabled)
         self.handle = self.bar.add_task("episodes", total=_total(config), completed=len(run.done), sr="")
 
     def update(self, rec: EpisodeRecord) -> None:

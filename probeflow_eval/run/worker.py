@@ -9,6 +9,7 @@ outlives its run.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import queue
 import signal
 import sys
@@ -113,17 +114,13 @@ class Worker:
         video = self.video_dir is not None and unit.seed == c.seeds[0] and episode < c.videos
         frames: list = []
         self.policy.solver = choice.solver
+        errored = functools.partial(
+            EpisodeRecord.errored, suite=c.suite, task=unit.task, seed=unit.seed, episode=episode, solver=choice.spec
+        )
         try:
             env = self._env(unit.task, video)
         except Exception as err:  # noqa: BLE001 - an env that cannot be built is a machine error, not an outcome
-            return EpisodeRecord.errored(
-                suite=c.suite,
-                task=unit.task,
-                seed=unit.seed,
-                episode=episode,
-                solver=choice.spec,
-                error=f"building the env: {type(err).__name__}: {err}",
-            )
+            return errored(error=f"building the env: {type(err).__name__}: {err}")
         rec = run_episode(
             env,
             self.policy,
@@ -146,15 +143,7 @@ class Worker:
 
                 write_chunks(self.chunk_dir, rec.key(), self.policy.recorded_inputs)
         except OSError as err:  # a full disk: the episode's files are missing, so it has no usable record
-            return EpisodeRecord.errored(
-                suite=c.suite,
-                task=unit.task,
-                seed=unit.seed,
-                episode=episode,
-                solver=choice.spec,
-                wall_s=rec.wall_s,
-                error=f"writing its files: {type(err).__name__}: {err}",
-            )
+            return errored(wall_s=rec.wall_s, error=f"writing its files: {type(err).__name__}: {err}")
         return rec
 
     def close(self) -> None:

@@ -44,10 +44,7 @@ def _rot_make(batch, gen):
 
 
 ROTATION = Problem(
-    "rotation",
-    velocity=_rot_velocity,
-    exact=lambda x0, cond: _rotate(x0, 1.5 * cond["rate"]["omega"]),
-    make=_rot_make,
+    "rotation", velocity=_rot_velocity, exact=lambda x0, cond: _rotate(x0, 1.5 * cond["rate"]["omega"]), make=_rot_make
 )
 
 
@@ -57,10 +54,7 @@ def _riccati_make(batch, gen):
 
 
 RICCATI = Problem(
-    "riccati",
-    velocity=lambda x, t, cond: -(x**2),
-    exact=lambda x0, cond: x0 / (1 + x0),
-    make=_riccati_make,
+    "riccati", velocity=lambda x, t, cond: -(x**2), exact=lambda x0, cond: x0 / (1 + x0), make=_riccati_make
 )
 
 PROBLEMS = [ROTATION, RICCATI]

@@ -16,10 +16,7 @@ from probeflow_eval.envs import SUITES, MissingDependencyError, get_suite, make_
 
 #: A small task where a suite's first is a big scene (the fewest objects builds and steps fastest); the other
 #: suites use their first task.
-SMALL_TASK = {
-    "metaworld_mt50": "reach-v3",
-    "libero_10": "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
-}
+SMALL_TASK = {"metaworld_mt50": "reach-v3", "libero_10": "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"}
 #: Suites whose env takes over 5 s to build on 2 CPU cores (measured: libero_10 3.5-11.7 s, libero_90 5.8-8.6 s;
 #: the other LIBERO suites 2.8-4.2 s, robosuite_tasks ~1.3 s, metaworld_mt50 ~0.5 s).
 SLOW_TO_BUILD = frozenset({"libero_10", "libero_90"})

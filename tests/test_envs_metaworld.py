@@ -12,14 +12,7 @@ import warnings
 import numpy as np
 import pytest
 
-from probeflow_eval.envs import (
-    MissingDependencyError,
-    get_suite,
-    list_suites,
-    list_tasks,
-    make_env,
-    resolve_tasks,
-)
+from probeflow_eval.envs import MissingDependencyError, get_suite, list_suites, list_tasks, make_env, resolve_tasks
 
 SUITE = "metaworld_mt50"
 ACTIONS = np.random.default_rng(0).uniform(-1.5, 1.5, size=(40, 4)).astype(np.float32)  # some out of the box

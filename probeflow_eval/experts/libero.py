@@ -83,7 +83,7 @@ TASK_SETTINGS: dict[str, dict[str, float]] = {
     "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate": {
         "yaw_deg": 65.0,
         "bowl_rim": 0.032,
-    },
+    }
 }
 
 

@@ -365,3 +365,16 @@ def test_sigterm_during_long_solves_stops_the_run_in_seconds(checkpoint, tmp_pat
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err.decode()[-2000:]
     assert time.monotonic() - sent < 10, "a stop must not wait for a whole episode of long solves"
+
+
+@pytest.mark.parametrize("where", ["a_file", "a_file/run"])
+def test_an_out_that_cannot_be_a_run_directory_is_refused_before_the_preflight(
+    checkpoint, tmp_path, where, monkeypatch
+):
+    import probeflow_eval.run.runner as runner
+
+    (tmp_path / "a_file").write_text("not a directory\n")
+    monkeypatch.setattr(runner, "preflight", lambda *a: pytest.fail("the preflight ran before --out was checked"))
+    res = invoke(run_args(checkpoint, tmp_path / where))
+    assert res.exit_code == 2 and "not a directory" in one_error_line(res)
+    assert (tmp_path / "a_file").read_text() == "not a directory\n"

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
+from probeflow_eval._io import check_output_dir
 from probeflow_eval._progress import progress_bar
 from probeflow_eval.aggregate import SolverSummary, summarize
 from probeflow_eval.records import EpisodeRecord, RecordKey
@@ -46,6 +47,7 @@ def evaluate(
     from probeflow_eval.policies import set_single_thread
 
     out = Path(out)
+    check_output_dir(out)  # a file, a dangling link or a read-only disk in the way: refused before the preflight
     runner = make_backend(backend, workers, out)  # bad --backend / --workers: refused before anything is written
     set_single_thread()  # before the manifest, which records the thread count
     worker = preflight(config, out) if _work_remains(config, out) else None

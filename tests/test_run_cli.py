@@ -442,7 +442,8 @@ def test_a_killed_worker_is_retried_and_nothing_is_lost_or_doubled(checkpoint, t
 def test_unwritable_output_directory_is_refused(checkpoint, tmp_path):
     (tmp_path / "file").write_text("not a directory")
     res = CliRunner().invoke(app, run_args(checkpoint, tmp_path / "file" / "run"))
-    assert res.exit_code == 2 and "cannot write the output directory" in res.stderr
+    assert res.exit_code == 2 and "file is not a directory, so" in res.stderr and "run cannot be made" in res.stderr
+    assert not (tmp_path / "file").is_dir()
 
 
 def test_a_line_cut_by_a_kill_is_run_again(checkpoint, tmp_path):

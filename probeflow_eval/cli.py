@@ -96,6 +96,21 @@ def solvers_command() -> None:
     Console().print(table)
 
 
+@app.command("protocols")
+@boundary
+def protocols_command() -> None:
+    """List the evaluation protocols (`run --protocol NAME`): budgets per suite, render size, image timing,
+    instructions, default seeds; then where each is read from and what it does not reproduce."""
+    from probeflow_eval.protocols import get_protocol, list_protocols, protocols_markdown
+
+    typer.echo(protocols_markdown() + "\n")
+    for name in list_protocols():
+        protocol = get_protocol(name)
+        typer.echo(f"{name}: {protocol.summary}. Source: {protocol.source}. Seeds: {protocol.seed_note}.")
+        for difference in protocol.differences:
+            typer.echo(f"  not reproduced: {difference}")
+
+
 def _train_option(name: str, text: str) -> Any:
     """A ``train`` option ``--name``: None is "not given", and the help shows TrainConfig's default for ``name``."""
     import dataclasses
@@ -333,6 +348,7 @@ def run_command(
     device: str | None = _run_option("device"),
     videos: int | None = _run_option("videos"),
     record_chunks: bool | None = _run_option("record_chunks"),
+    protocol: str | None = _run_option("protocol"),
     config: Path | None = typer.Option(
         None,
         "--config",
@@ -358,6 +374,7 @@ def run_command(
         device=device,
         videos=videos,
         record_chunks=record_chunks,
+        protocol=protocol,
     )
     run_config = RunConfig.from_manifest(config, given) if config is not None else RunConfig.resolve(**given)
     _execute(run_config, out, workers, backend)
@@ -390,6 +407,7 @@ def sweep_command(
     max_steps: int | None = _run_option("max_steps"),
     n_action_steps: int | None = _run_option("n_action_steps"),
     device: str | None = _run_option("device"),
+    protocol: str | None = _run_option("protocol"),
     workers: int = _WORKERS,
     backend: str = _BACKEND,
     out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
@@ -409,6 +427,7 @@ def sweep_command(
         max_steps=max_steps,
         n_action_steps=n_action_steps,
         device=device,
+        protocol=protocol,
     )
     _execute(run_config, out or Path(f"runs/sweep_{parameter}"), workers, backend)
 
@@ -422,6 +441,7 @@ def _execute(config: Any, out: Path, workers: int, backend: str) -> None:
     from probeflow_eval.tables import markdown_table, per_task_table
 
     make_backend(backend, workers)  # refused here, before the run directory exists
+    typer.echo(config.header())
     try:
         summaries = evaluate(config, out, workers=workers, backend=backend)
     except RunInterrupted as stop:

@@ -47,6 +47,7 @@ def load_runs(run_dirs: list[Path]) -> tuple[list[EpisodeRecord], list[dict[str,
                 raise ValueError(f"episode {r.key()} appears in both {seen[r.key()]} and {run}")
             seen[r.key()] = run
             records.append(r)
+    check_one_protocol(manifests, run_dirs)
     if not records:
         raise ValueError(f"no finished episodes in {', '.join(map(str, run_dirs))}")
     return records, manifests
@@ -190,12 +191,32 @@ def _intro(m0: dict[str, Any], records: list[EpisodeRecord]) -> str:
         )
     )
     return (
-        f"Policy `{m0['config']['policy']}` on `{m0['config']['suite']}`; "
+        f"Policy `{m0['config']['policy']}` on `{m0['config']['suite']}` under protocol {_protocol_text(m0)}; "
         f"{len({r.task for r in records})} task(s), seeds {sorted({r.seed for r in records})}, "
         f"{counted}. Success is mean ± std over seeds (each seed's rate pools its tasks and "
         "episodes); the 95% interval is Wilson's on all episodes pooled. Steps, NFE and latencies are means per "
         "action chunk (one chunk = one encoder pass + one solve)."
     )
+
+
+def run_protocol(manifest: dict[str, Any]) -> str:
+    """The protocol a run used: its config's, or ``project`` for runs made before protocols were named."""
+    return str(manifest["config"].get("protocol") or "project")
+
+
+def _protocol_text(manifest: dict[str, Any]) -> str:
+    from probeflow_eval.protocols import PROTOCOLS
+
+    name = run_protocol(manifest)
+    return f"`{name}` ({PROTOCOLS.get(name).summary})" if name in PROTOCOLS else f"`{name}`"
+
+
+def check_one_protocol(manifests: list[dict[str, Any]], runs: list[Any]) -> None:
+    """Runs under different protocols (budgets, images, instructions) do not share a table."""
+    names = [run_protocol(m) for m in manifests]
+    if len(set(names)) > 1:
+        listed = ", ".join(f"{r} ({n})" for r, n in zip(runs, names))
+        raise ValueError(f"these runs used different evaluation protocols and cannot share a report: {listed}")
 
 
 def _provenance(manifests: list[dict[str, Any]], command: str) -> list[str]:

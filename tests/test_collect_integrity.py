@@ -200,11 +200,10 @@ def copy_of(src: Path, dst: Path) -> Path:
 def test_a_complete_dataset_is_refused_before_any_work_unless_overwrite(tmp_path, tiny):
     out = copy_of(tiny, tmp_path / "demos")
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    t0 = time.monotonic()
     res = collect(out, *TINY[:2], "--episodes", "3", *TINY[4:])
     assert res.returncode == 2
     assert "already holds meta.json; pass --overwrite" in one_error_line(res)
-    assert time.monotonic() - t0 < 5, "refused after the work, not before"
+    assert "expert success" not in res.stdout, "refused after the work, not before"  # no episode was rolled out
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     res = collect(out, *TINY[:2], "--episodes", "3", *TINY[4:], "--overwrite")
     assert res.returncode == 0, res.stderr

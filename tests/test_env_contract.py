@@ -113,7 +113,7 @@ def test_every_suite_declares_its_options_once(name):
     assert set(docs) >= {"pixels", "image_size", "max_episode_steps", "terminate_on_success", "render_mode"}
     assert all(doc.strip() for doc in docs.values())
     with pytest.raises(ValueError, match="expected one of: " + ", ".join(docs) + "$"):
-        make_env(name, suite.tasks()[0], no_such_option=1)
+        make_env(name, suite.tasks()[0], qq=1)
     defaults = suite.parse_options()
     assert defaults.max_episode_steps == suite.default_max_steps() and defaults.image_size == (128, 128)
     with pytest.raises(dataclasses.FrozenInstanceError):

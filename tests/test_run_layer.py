@@ -198,8 +198,8 @@ def test_committed_reports_regenerate_with_identical_table_rows(tmp_path, report
     out = write_markdown(
         [ROOT / r for r in runs], tmp_path / "r.md", plots=False, fidelity=ROOT / fidelity if fidelity else None
     )
-    rows = lambda p: [line for line in p.read_text().splitlines() if line.startswith("|")]
-    assert rows(out) == rows(report)
+    rows = lambda p: [line for line in p.read_text().splitlines() if line.startswith(("|", "Policy `"))]
+    assert rows(out) == rows(report)  # the tables, and the intro line that names the policy, suite and protocol
 
 
 def test_an_allocation_figure_with_no_successful_episode_is_skipped_and_said(tmp_path):

@@ -47,6 +47,7 @@ class EnvOptions:
     max_episode_steps: int | None = option(None, "truncate after this many steps; None: the suite's own limit")
     terminate_on_success: bool = option(True, "end the episode at the first success")
     render_mode: str | None = option(None, "None or 'rgb_array' (render() returns the camera image, e.g. for videos)")
+    instruction: str | None = option(None, "the instruction the env states (info['instruction']); None: the suite's")
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", _image_size(self.image_size))
@@ -54,6 +55,8 @@ class EnvOptions:
         if steps is not None and not (is_int(steps) and steps >= 1):
             raise ValueError(f"max_episode_steps must be an int >= 1 (or None: the suite's own limit), got {steps!r}")
         check_bool(self, "pixels", "terminate_on_success")
+        if self.instruction is not None and not (isinstance(self.instruction, str) and self.instruction.strip()):
+            raise ValueError(f"instruction must be None or a non-empty string, got {self.instruction!r}")
         if self.render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {self.render_mode!r}")
 

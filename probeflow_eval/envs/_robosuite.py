@@ -41,12 +41,17 @@ class RobosuiteOptions(EnvOptions):
     pixels: bool = option(False, "add the agentview camera under obs['pixels'] (off by default: a render per step)")
     pixels_wrist: bool = option(False, "add the wrist camera (robot0_eye_in_hand) under obs['pixels_wrist']")
     settle_steps: int = option(0, "no-op steps after each reset, not counted as episode steps (0, as robomimic)")
+    camera_observables: bool = option(
+        False,
+        "take images from robosuite's camera observables (sampled inside the step's physics substeps, what "
+        "LIBERO's OffScreenRenderEnv returns and LeRobot, OpenVLA, openpi feed) rather than rendering after the step",
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not (is_int(self.settle_steps) and self.settle_steps >= 0):
             raise ValueError(f"settle_steps must be an int >= 0, got {self.settle_steps!r}")
-        check_bool(self, "pixels_wrist")
+        check_bool(self, "pixels_wrist", "camera_observables")
 
 
 @contextlib.contextmanager
@@ -84,7 +89,7 @@ class RobosuiteEnv(gym.Env[dict[str, np.ndarray], np.ndarray], abc.ABC):
 
     def __init__(self, *, instruction: str, options: RobosuiteOptions, seed: int | None) -> None:
         check_seed(seed)
-        self.instruction = instruction
+        self.instruction = options.instruction or instruction
         self.options = options
         self.render_mode = options.render_mode
         self._cameras = {"pixels": AGENT_CAMERA} if options.pixels else {}
@@ -104,6 +109,19 @@ class RobosuiteEnv(gym.Env[dict[str, np.ndarray], np.ndarray], abc.ABC):
         self.state_layout: tuple[tuple[str, int], ...] = PROPRIO + tuple((k, np.size(spec[k])) for k in self._objects)
         self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
         self.observation_space = self._observation_space()
+
+    def _camera_kwargs(self) -> dict[str, Any]:
+        """The robosuite constructor's camera arguments: observables for ``options.camera_observables``, else none
+        (cameras are then rendered by ``_render_camera``, once per step)."""
+        if not (self.options.camera_observables and self._cameras):
+            return {"use_camera_obs": False}
+        height, width = self.options.image_size
+        return {
+            "use_camera_obs": True,
+            "camera_names": list(self._cameras.values()),
+            "camera_heights": height,
+            "camera_widths": width,
+        }
 
     @abc.abstractmethod
     def _build(self, offscreen: bool) -> Any:
@@ -174,7 +192,10 @@ class RobosuiteEnv(gym.Env[dict[str, np.ndarray], np.ndarray], abc.ABC):
         obs = {"state": np.concatenate(parts).astype(np.float32)}
         self._frame = None
         for key, camera in self._cameras.items():
-            obs[key] = self._render_camera(camera)
+            if self.options.camera_observables:  # sampled by robosuite during the step, bottom-up as MuJoCo reads
+                obs[key] = np.ascontiguousarray(raw[f"{camera}_image"][::-1, ::-1])
+            else:
+                obs[key] = self._render_camera(camera)
         if "pixels" in obs:
             self._frame = obs["pixels"]
         return obs

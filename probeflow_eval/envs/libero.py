@@ -271,7 +271,7 @@ class LiberoEnv(RobosuiteEnv):
         self._libero = ControlEnv(
             bddl_file_name=files.bddl_file,
             has_offscreen_renderer=offscreen,
-            use_camera_obs=False,  # cameras are rendered by _render_camera, once per step
+            **self._camera_kwargs(),
             hard_reset=False,
             ignore_done=True,  # episode ends are ours; robosuite would refuse to step past its horizon
         )

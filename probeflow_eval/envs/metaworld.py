@@ -197,7 +197,7 @@ class MetaWorldEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         options = MetaWorldOptions() if options is None else options
         check_seed(seed)
         self.task = task
-        self.instruction = INSTRUCTIONS[task]
+        self.instruction = options.instruction or INSTRUCTIONS[task]
         self.options = options
         self.render_mode = options.render_mode
         renders = options.pixels or options.render_mode is not None

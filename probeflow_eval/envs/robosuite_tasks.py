@@ -66,7 +66,7 @@ class RobosuiteTaskEnv(RobosuiteEnv):
             controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
             has_renderer=False,
             has_offscreen_renderer=offscreen,
-            use_camera_obs=False,  # cameras are rendered by _render_camera, once per step
+            **self._camera_kwargs(),
             reward_shaping=False,  # sparse: 1 at success, as LIBERO
             control_freq=20,
             hard_reset=False,

@@ -22,8 +22,8 @@ Any flow-matching model can be wrapped by :class:`FlowPolicy` if it satisfies :c
   - ``state``: float32 ``[B, S]`` (standardised first when the policy has a :class:`Normalizer`);
   - ``pixels`` (optional): uint8 ``[B, H, W, 3]``; other cameras under other ``pixels*`` keys (``pixels_wrist``);
   - ``task_index`` (optional): int64 ``[B]``, the task's position in the policy's task list;
-  - ``task`` (a str, for models with ``takes_task_name``): the task set by ``reset``; ``instruction`` (a str) when
-    the caller's observation carries one.
+  - ``task`` and ``instruction`` (strs, for models with ``takes_task_name``): the task set by ``reset``, and the
+    instruction the caller's observation carries (``run`` puts the env's ``info["instruction"]`` there).
 
   With ``n_obs_steps = k > 1`` the tensors have a time axis after the batch axis: the last ``k`` observations.
 

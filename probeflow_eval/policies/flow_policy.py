@@ -287,10 +287,11 @@ class FlowPolicy:
             if key.startswith("pixels") and obs[key] is not None:
                 pixels = torch.as_tensor(obs[key], device=self.device)
                 batch[key] = pixels[None] if unbatched else pixels
-        if isinstance(obs.get("instruction"), str):
-            batch["instruction"] = obs["instruction"]
-        if self.task is not None and getattr(self.model, "takes_task_name", False):
-            batch["task"] = self.task  # a language-conditioned model finds its instruction from it
+        if getattr(self.model, "takes_task_name", False):  # a language-conditioned model
+            if isinstance(obs.get("instruction"), str):
+                batch["instruction"] = obs["instruction"]  # what the env states (the protocol's instruction)
+            if self.task is not None:
+                batch["task"] = self.task  # else it finds its instruction from the task
         if obs.get("task_index") is not None:
             index = torch.as_tensor(obs["task_index"], dtype=torch.int64, device=self.device)
             batch["task_index"] = index.expand(state.shape[0]) if index.ndim == 0 else index.reshape(state.shape[0])

@@ -152,15 +152,18 @@ def _rename_map(preprocessor: dict[str, Any] | None) -> dict[str, str]:
     return {}
 
 
-def feed_for(ref: str, config: dict[str, Any], preprocessor: dict[str, Any] | None, suite: str) -> Feed:
-    """How ``suite``'s observations feed this checkpoint, or a ValueError naming what does not fit."""
+def feed_for(ref: str, config: dict[str, Any], preprocessor: dict[str, Any] | None, suite: str,
+             rename_map: dict[str, str] | None = None) -> Feed:
+    """How ``suite``'s observations feed this checkpoint, or a ValueError naming what does not fit;
+    ``rename_map`` replaces the saved one (lerobot-eval's ``--rename_map``)."""
     name = family_of(suite)
     if name is None:
         raise ValueError(f"lerobot:{ref} cannot be fed suite {suite!r}: no LeRobot observation mapping for it "
                          f"(mapped: LIBERO, robosuite_tasks, MetaWorld)")
     family = FAMILIES[name]
     inputs = config.get("input_features") or {}
-    renamed_from = {new: old for old, new in _rename_map(preprocessor).items()}
+    renames = _rename_map(preprocessor) if rename_map is None else rename_map
+    renamed_from = {new: old for old, new in renames.items()}
     state = inputs.get("observation.state")
     if state is None or list(state.get("shape", [])) != [family.state_dim]:
         got = "none" if state is None else f"shape {state.get('shape')}"
@@ -218,23 +221,27 @@ class LeRobotSource:
                 unfit[suite] = str(err)
         horizon = chunk_length(config)
         return PolicyInfo(tasks=(), horizon=horizon, n_action_steps=min(int(config["n_action_steps"]), horizon),
-                          env_options=env_options, unfit=unfit)
+                          env_options=env_options, unfit=unfit, any_image_size=True)
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None) -> Any:
+    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
+             rename_map: dict[str, str] | None = None) -> Any:
         from probeflow_eval.policies.flow_policy import FlowPolicy
 
         if suite is None:
             raise ValueError(f"lerobot:{ref}: say which suite it will be fed (load_policy(..., suite=...)); "
                              "the observation mapping is per suite")
         config, preprocessor = self._read(ref)
-        feed = feed_for(ref, config, preprocessor, suite)
-        model = load_model(ref, feed, device=device)
+        feed = feed_for(ref, config, preprocessor, suite, rename_map)
+        has_rename_step = any(st.get("registry_name") == "rename_observations_processor"
+                              for st in (preprocessor or {}).get("steps", []))
+        model = load_model(ref, feed, device=device, rename_map=rename_map if has_rename_step else None)
         return FlowPolicy(model, solver, n_action_steps=n_action_steps or min(model.n_action_steps, model.chunk_length),
                           state_index=tuple(range(feed.state_dim)), device=device)
 
 
-def load_model(ref: str, feed: Feed, *, device: str = "cpu") -> LeRobotFlowModel:
-    """The checkpoint (weights and both processor pipelines) as a :class:`LeRobotFlowModel` on ``device``."""
+def load_model(ref: str, feed: Feed, *, device: str = "cpu", rename_map: dict[str, str] | None = None) -> LeRobotFlowModel:
+    """The checkpoint (weights and both processor pipelines) as a :class:`LeRobotFlowModel` on ``device``;
+    ``rename_map`` replaces the pre-processor's saved one, as lerobot-eval does (None keeps it)."""
     require_lerobot()
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -243,8 +250,10 @@ def load_model(ref: str, feed: Feed, *, device: str = "cpu") -> LeRobotFlowModel
         config = PreTrainedConfig.from_pretrained(ref)
         config.device = str(device)
         policy = get_policy_class(config.type).from_pretrained(ref, config=config)
-        pre, post = make_pre_post_processors(config, pretrained_path=ref,
-                                             preprocessor_overrides={"device_processor": {"device": str(device)}})
+        overrides: dict[str, Any] = {"device_processor": {"device": str(device)}}
+        if rename_map is not None:
+            overrides["rename_observations_processor"] = {"rename_map": dict(rename_map)}
+        pre, post = make_pre_post_processors(config, pretrained_path=ref, preprocessor_overrides=overrides)
     return LeRobotFlowModel(policy, pre, post, feed)
 
 

@@ -30,6 +30,8 @@ class PolicyInfo:
     env_options: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
     #: suite -> why the policy cannot be fed that suite's observations (a missing camera, another state size)
     unfit: dict[str, str] = dataclasses.field(default_factory=dict)
+    #: the policy resizes images itself (LeRobot's pre-processors), so a protocol may render any size
+    any_image_size: bool = False
 
     def env_options_for(self, suite: str) -> dict[str, Any]:
         """The options to build ``suite``'s envs with; a ValueError saying why for a suite it cannot be fed."""
@@ -45,8 +47,10 @@ class PolicySource(Protocol):
         """The folder the policy loads from and the files that decide what it computes (weights, configs,
         processors), for :func:`pin_policy`; None when they cannot be located (a hub id not on this disk)."""
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None) -> Any:
-        """``suite``: the suite it will be fed (a source whose observation mapping is per suite needs it)."""
+    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
+             rename_map: dict[str, str] | None = None) -> Any:
+        """``suite``: the suite it will be fed (a source whose observation mapping is per suite needs it);
+        ``rename_map``: replaces a LeRobot checkpoint's saved observation rename map (None keeps it)."""
 
 
 POLICY_SOURCES: Registry[PolicySource] = Registry("policy source")
@@ -70,10 +74,13 @@ def describe_policy(spec: str | Path) -> PolicyInfo:
 
 
 def load_policy(spec: str | Path, solver: Any = "euler:n=10", device: str = "cpu", *,
-                n_action_steps: int | None = None, suite: str | None = None) -> Any:
-    """A :class:`~probeflow_eval.policies.FlowPolicy` for any policy spec; ``suite``: the suite it will be fed."""
+                n_action_steps: int | None = None, suite: str | None = None,
+                rename_map: dict[str, str] | None = None) -> Any:
+    """A :class:`~probeflow_eval.policies.FlowPolicy` for any policy spec; ``suite``: the suite it will be fed;
+    ``rename_map``: replaces a LeRobot checkpoint's saved rename map, as lerobot-eval's ``--rename_map`` does."""
     source, ref = split_spec(spec)
-    return POLICY_SOURCES.get(source).load(ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite)
+    return POLICY_SOURCES.get(source).load(ref, solver=solver, device=device, n_action_steps=n_action_steps,
+                                           suite=suite, rename_map=rename_map)
 
 
 def pin_policy(spec: str | Path) -> dict[str, Any]:
@@ -139,9 +146,12 @@ class CheckpointSource:
         return PolicyInfo(tasks=tuple(config.tasks), horizon=config.model.head.horizon,
                           n_action_steps=config.n_action_steps, suite=(config.dataset or {}).get("suite"))
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None) -> Any:
+    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
+             rename_map: dict[str, str] | None = None) -> Any:
         from probeflow_eval.policies.checkpoint import load_checkpoint_policy
 
+        if rename_map:
+            raise ValueError(f"{ref} is a probeflow-eval checkpoint: it has no observation rename map to replace")
         return load_checkpoint_policy(ref, solver=solver, device=device, n_action_steps=n_action_steps)
 
 
@@ -164,8 +174,10 @@ class LazySource:
     def files(self, ref: str) -> tuple[Path, list[Path]] | None:
         return self._source().files(ref)
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None) -> Any:
-        return self._source().load(ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite)
+    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
+             rename_map: dict[str, str] | None = None) -> Any:
+        return self._source().load(ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite,
+                                   rename_map=rename_map)
 
 
 #: LeRobot's flow-matching policies, ``lerobot:PATH_OR_HUB_ID`` (lerobot itself is imported only on use).

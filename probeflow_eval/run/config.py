@@ -74,9 +74,17 @@ class RunConfig:
         "solver spec, repeatable (default: the paper's set)",
     )
     episodes: int = _field(10, "--episodes", "episodes per task per seed")
-    seeds: tuple[int, ...] = _field((0, 1, 2, 3, 4), "--seeds", "comma-separated evaluation seeds")
+    seeds: tuple[int, ...] = _field(
+        (), "--seeds", "comma-separated evaluation seeds (default: the protocol's; project 0-4, lerobot 1)"
+    )
     max_steps: int | None = _field(
-        None, "--max-steps", "env step limit per episode (default: the suite's; MetaWorld 500, LIBERO 220-520)"
+        None, "--max-steps", "env step limit per episode (default: the protocol's for the suite; MetaWorld 500)"
+    )
+    protocol: str = _field(
+        "",
+        "--protocol",
+        "evaluation protocol: budgets, render size, image timing, instructions, seeds "
+        "(`probeflow-eval protocols`; default: lerobot for a lerobot: checkpoint, else project)",
     )
     n_action_steps: int | None = _field(None, "--n-action-steps", "actions executed per chunk (default: the policy's)")
     device: str = _field("cpu", "--device", "torch device")
@@ -112,6 +120,7 @@ class RunConfig:
         device: str | None = None,
         videos: int | None = None,
         record_chunks: bool | None = None,
+        protocol: str | None = None,
     ) -> RunConfig:
         """Raw values as a user gives them (comma lists, spec strings) -> a checked config; None is "not given",
         which takes the field's default.
@@ -132,6 +141,7 @@ class RunConfig:
             device=device,
             videos=videos,
             record_chunks=record_chunks,
+            protocol=protocol,
         )
         given = {k: v for k, v in raw.items() if v is not None}
         suite_obj = get_suite(given.get("suite", _DEFAULTS["suite"]))  # an unknown suite is named before anything else
@@ -212,6 +222,12 @@ class RunConfig:
                 flags.append((flag, value))
         return flags
 
+    def header(self) -> str:
+        """The run's first line: the protocol and what it sets for this suite (budget, images, seeds)."""
+        from probeflow_eval.protocols import get_protocol
+
+        return get_protocol(self.protocol).describe(self.suite)
+
     def command(self, out: Any) -> str:
         """The ``probeflow-eval run`` command that reproduces this run into ``out``."""
         return command_line("run", [*self.flags(), ("--out", out)])
@@ -225,14 +241,22 @@ def _fill_defaults(c: RunConfig) -> None:
     """The defaults that depend on the suite or the policy, worked out once, on the frozen config."""
     from probeflow_eval.envs import get_suite
     from probeflow_eval.policies import default_policy, describe_policy
+    from probeflow_eval.policies.sources import split_spec
+    from probeflow_eval.protocols import default_protocol, get_protocol
 
     suite = get_suite(c.suite)
     if not c.policy:
         object.__setattr__(c, "policy", str(default_policy(c.suite, c.tasks)))  # the first that knows the tasks
     if not c.tasks:
         object.__setattr__(c, "tasks", tuple(describe_policy(c.policy).tasks) or tuple(suite.tasks()))  # any-task: all
+    if not c.protocol:
+        object.__setattr__(c, "protocol", default_protocol(split_spec(c.policy)[0], c.suite))
+    protocol = get_protocol(c.protocol)
+    protocol.check_suite(c.suite)
     if c.max_steps is None:
-        object.__setattr__(c, "max_steps", suite.default_max_steps())
+        object.__setattr__(c, "max_steps", protocol.max_steps(c.suite))
+    if not c.seeds:
+        object.__setattr__(c, "seeds", protocol.seeds)
 
 
 #: sweep parameter -> the ProbeFlow option it sets
@@ -287,6 +311,7 @@ def flag_help(name: str) -> tuple[str, str]:
 def canonical_identity(config_json: dict[str, Any]) -> dict[str, Any]:
     """A stored config with its solvers canonical (old manifests hold the user's spelling)."""
     out = dict(config_json)
+    out.setdefault("protocol", "project")  # runs made before protocols were named ran under the project's settings
     out["solvers"] = [canonical_spec(s) for s in config_json.get("solvers", [])]
     return out
 
@@ -345,6 +370,7 @@ def _check_solvers(solvers: tuple[SolverChoice, ...]) -> None:
 def _check_against_suite_and_policy(c: RunConfig) -> None:
     from probeflow_eval.envs import get_suite
     from probeflow_eval.policies import check_device, describe_policy
+    from probeflow_eval.protocols import get_protocol
 
     suite = get_suite(c.suite)
     policy = describe_policy(c.policy)
@@ -356,6 +382,7 @@ def _check_against_suite_and_policy(c: RunConfig) -> None:
         )
     for task in c.tasks:
         suite.check_task(task)
+        get_protocol(c.protocol).instruction(c.suite, task)  # an instruction set that does not cover it is refused
     check_device(c.device)
     unknown = [t for t in c.tasks if policy.tasks and t not in policy.tasks]
     if unknown:

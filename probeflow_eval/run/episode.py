@@ -120,12 +120,13 @@ def _roll(
 ) -> None:
     """Reset and step until the episode ends, counting into ``tally``; raises what the env or policy raise."""
     obs, info = env.reset(seed=scene)
+    instruction = info.get("instruction")  # what the env states (the protocol's); a VLA reads it with the obs
     if on_frame is not None:
         on_frame(env.render())
     while True:
         if should_stop is not None and should_stop():
             raise EpisodeCancelled(name)
-        action = policy.act(obs)
+        action = policy.act(obs if instruction is None else {**obs, "instruction": instruction})
         t0 = time.perf_counter()
         obs, _, terminated, truncated, info = env.step(action)
         tally.env_time += time.perf_counter() - t0

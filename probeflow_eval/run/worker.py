@@ -68,16 +68,20 @@ class Worker:
     def __init__(self, config: RunConfig, run_dir: Path | None = None) -> None:
         """``run_dir``: where videos (``--videos``) and recorded chunks (``--record-chunks``) go."""
         from probeflow_eval.policies import describe_policy, load_policy, set_single_thread
+        from probeflow_eval.protocols import get_protocol
 
         set_single_thread()
         self.config = config
-        self.env_options = describe_policy(config.policy).env_options_for(config.suite)  # cameras it must see
+        self.protocol = get_protocol(config.protocol)
+        self.info = describe_policy(config.policy)
+        self.env_options = self.info.env_options_for(config.suite)  # cameras it must see
         self.policy = load_policy(
             config.policy,
             solver=config.solvers[0].solver,
             device=config.device,
             n_action_steps=config.n_action_steps,
             suite=config.suite,
+            rename_map={} if self.protocol.rename_map == "empty" else None,
         )
         self.policy.warmup()
         self.envs: dict[tuple[str, bool], Any] = {}
@@ -91,9 +95,11 @@ class Worker:
 
         if (task, video) not in self.envs:
             extra = {"render_mode": "rgb_array"} if video else {}
-            self.envs[task, video] = make_env(
-                self.config.suite, task, max_episode_steps=self.config.max_steps, **self.env_options, **extra
+            options = self.protocol.env_options(
+                self.config.suite, task, self.env_options, any_image_size=self.info.any_image_size
             )
+            options["max_episode_steps"] = self.config.max_steps  # the protocol's budget unless --max-steps
+            self.envs[task, video] = make_env(self.config.suite, task, **options, **extra)
         return self.envs[task, video]
 
     def run(

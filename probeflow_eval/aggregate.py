@@ -50,6 +50,8 @@ class SolverSummary:
     probed_chunks: int  #: chunks with a probe similarity
     step_share: dict[int, float]  #: N -> share of chunks solved with N steps
     per_task: dict[str, float]  #: task -> success rate over all its episodes
+    #: the most rows a chunk was solved with (``run --batch``); > 1: the ms columns are batched calls' times
+    batch: int = 1
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -120,6 +122,7 @@ def _summary(solver: str, label: str, recs: list[EpisodeRecord], errors: int = 0
         probed_chunks=len(sims),
         step_share={n: c / len(steps) for n, c in sorted(Counter(steps).items())} if steps else {},
         per_task={t: float(np.mean(v)) for t, v in sorted(by_task.items())},
+        batch=max((b for r in recs for b in r.chunk_batch), default=1),
     )
 
 

@@ -349,6 +349,7 @@ def run_command(
     videos: int | None = _run_option("videos"),
     record_chunks: bool | None = _run_option("record_chunks"),
     protocol: str | None = _run_option("protocol"),
+    batch: int | None = _run_option("batch"),
     config: Path | None = typer.Option(
         None,
         "--config",
@@ -375,6 +376,7 @@ def run_command(
         videos=videos,
         record_chunks=record_chunks,
         protocol=protocol,
+        batch=batch,
     )
     run_config = RunConfig.from_manifest(config, given) if config is not None else RunConfig.resolve(**given)
     _execute(run_config, out, workers, backend)
@@ -408,6 +410,7 @@ def sweep_command(
     n_action_steps: int | None = _run_option("n_action_steps"),
     device: str | None = _run_option("device"),
     protocol: str | None = _run_option("protocol"),
+    batch: int | None = _run_option("batch"),
     workers: int = _WORKERS,
     backend: str = _BACKEND,
     out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
@@ -428,6 +431,7 @@ def sweep_command(
         n_action_steps=n_action_steps,
         device=device,
         protocol=protocol,
+        batch=batch,
     )
     _execute(run_config, out or Path(f"runs/sweep_{parameter}"), workers, backend)
 
@@ -455,6 +459,23 @@ def _execute(config: Any, out: Path, workers: int, backend: str) -> None:
         )
         raise typer.Exit(EXIT_FAULT) from None
     typer.echo(markdown_table(summaries) + "\n\n" + per_task_table(summaries) + f"\n\nresults: {out}")
+    typer.echo(_throughput_line(out))
+
+
+def _throughput_line(out: Path) -> str:
+    """What this command ran per minute (from the summary it wrote); empty when it ran nothing."""
+    import json
+
+    try:
+        t = json.loads((out / "summary.json").read_text()).get("throughput") or {}
+    except (OSError, ValueError):
+        return ""
+    if not t.get("episodes"):
+        return "nothing left to run: every episode was already in the run directory"
+    return (
+        f"ran {t['episodes']} episodes in {t['wall_s']:.1f} s: {t['episodes_per_minute']:.1f} episodes per "
+        f"minute (batch {t['batch']}, {t['workers']} worker(s), {t['backend']})"
+    )
 
 
 def _replay_option(cls_name: str, name: str, flag: str, text: str) -> Any:

@@ -45,15 +45,22 @@ class EpisodeRecord:
     chunk_steps: tuple[int, ...] = ()
     chunk_calls: tuple[int, ...] = ()
     chunk_similarity: tuple[float, ...] = ()
+    #: rows of the batched call each chunk was solved in (``run --batch``); empty: every chunk at batch 1. The
+    #: chunk's encoder / solver / total ms are that call's, not a deployment latency
+    chunk_batch: tuple[int, ...] = ()
 
     def key(self) -> RecordKey:
         return (self.suite, self.task, self.seed, self.episode, self.solver)
 
     def to_json(self) -> dict[str, Any]:
-        """A plain dict; NaN stays NaN here and becomes null in ``_json.dumps``."""
-        return {
+        """A plain dict; NaN stays NaN here and becomes null in ``_json.dumps``. ``chunk_batch`` is left out at
+        batch 1, so records of unbatched runs read as they always did."""
+        out = {
             f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)
         }
+        if not out["chunk_batch"]:
+            del out["chunk_batch"]
+        return out
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> EpisodeRecord:
@@ -107,7 +114,7 @@ class EpisodeRecord:
 
 
 _FLOATS = ("nfe", "steps", "calls", "similarity", "encoder_ms", "solver_ms", "total_ms", "env_ms", "wall_s")
-_INT_LISTS = ("chunk_nfe", "chunk_steps", "chunk_calls")
+_INT_LISTS = ("chunk_nfe", "chunk_steps", "chunk_calls", "chunk_batch")
 _REQUIRED = ("suite", "task", "seed", "episode", "solver", "success", "env_steps", "chunks")
 
 

@@ -152,6 +152,7 @@ def _markdown(
         "",
         _intro(manifests[0], records),
         "",
+        *batch_notes(summaries),
         markdown_table(summaries),
         "",
         *_group_section(stats, partition, {r.task for r in records}),
@@ -197,6 +198,35 @@ def _intro(m0: dict[str, Any], records: list[EpisodeRecord]) -> str:
         "episodes); the 95% interval is Wilson's on all episodes pooled. Steps, NFE and latencies are means per "
         "action chunk (one chunk = one encoder pass + one solve)."
     )
+
+
+def batch_notes(summaries: list[Any]) -> list[str]:
+    """What a batched run (``run --batch``) changes in the table: its ms columns, and the solvers whose episodes
+    share one schedule by design (ProbeFlow ``batch=min``), said whenever such a run is reported."""
+    from probeflow_eval.solvers import make_solver
+
+    batch = max((s.batch for s in summaries), default=1)
+    if batch == 1:
+        return []
+    notes = [
+        f"Chunks were solved in batched calls of up to {batch} episodes (`run --batch {batch}`): the ms "
+        "columns are the batched calls' times, not a deployment latency; for per-sample solvers every "
+        "episode's record is the one it gets at batch 1."
+    ]
+    coupled = [s.label for s in summaries if s.batch > 1 and _batch_rule(make_solver, s.solver) == "min"]
+    if coupled:
+        notes.append(
+            f"{', '.join(f'`{c}`' for c in coupled)} couple the episodes of a batch by design (one N "
+            "for the batch, from its smallest S): their records depend on which episodes shared a batch."
+        )
+    return [*notes, ""]
+
+
+def _batch_rule(make_solver: Any, spec: str) -> str:
+    try:
+        return make_solver(spec).batch_rule
+    except ValueError:
+        return "per_sample"
 
 
 def run_protocol(manifest: dict[str, Any]) -> str:

@@ -13,8 +13,9 @@ def markdown_table(summaries: list[SolverSummary]) -> str:
     """The paper's Table I layout plus NFE, sequential calls (where recorded) and the pooled 95% interval."""
     calls = any(math.isfinite(s.calls) for s in summaries)
     errors = any(s.errors for s in summaries)  # the column appears only when a machine error was recorded
+    ms = latency_label(summaries)
     lines = [
-        "| Method | Avg steps | NFE |" + (" Calls |" if calls else "") + " Encoder ms | Solver ms | Total ms "
+        "| Method | Avg steps | NFE |" + (" Calls |" if calls else "") + f" Encoder {ms} | Solver {ms} | Total {ms} "
         "| Success % (mean ± std over seeds) | 95% CI |" + (" Errors (not counted) |" if errors else ""),
         "|---|---:|---:|" + ("---:|" if calls else "") + "---:|---:|---:|---:|---:|" + ("---:|" if errors else ""),
     ]
@@ -28,6 +29,20 @@ def markdown_table(summaries: list[SolverSummary]) -> str:
             + (f" {s.errors} |" if errors else "")
         )
     return "\n".join(lines)
+
+
+def latency_label(summaries: list[SolverSummary]) -> str:
+    """``ms`` for chunks solved one episode at a time; ``ms per batched call, B = 8`` for a batched run (the
+    batch's time, not a deployment latency). Batch-1 and batched times never share a column."""
+    batches = {s.batch for s in summaries}
+    if batches == {1}:
+        return "ms"
+    if len(batches) > 1 and 1 in batches:
+        raise ValueError(
+            "these results mix chunks solved at batch 1 and in batched calls (run --batch); their "
+            "latencies cannot share a column: report them apart"
+        )
+    return f"ms per batched call, B = {max(batches)}"
 
 
 def _or_dash(value: float) -> str:

@@ -32,6 +32,34 @@ class ChunkStats:
     steps: float  #: integration steps per sample
     similarity: float  #: ProbeFlow's probe cosine similarity, NaN for solvers without a probe
     calls: int  #: sequential velocity calls (the latency-critical path)
+    batch: int = 1  #: rows of the batched call the chunk was solved in (``run --batch``); its times are the batch's
+
+
+@dataclasses.dataclass(frozen=True)
+class RowChunk:
+    """One episode's chunk from :meth:`FlowPolicy.predict_rows`: actions ``[H, A]``, its stats, and (recording)
+    the solver inputs of its row."""
+
+    actions: np.ndarray
+    stats: ChunkStats
+    inputs: dict[str, Any] | None
+
+
+def _concat_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per-episode batches of one row -> one batch; a non-tensor entry (the task's text) must be the same."""
+    out: dict[str, Any] = {}
+    for key, value in rows[0].items():
+        if isinstance(value, torch.Tensor):
+            out[key] = torch.cat([r[key] for r in rows])
+        elif any(r[key] != value for r in rows):
+            raise ValueError(f"episodes batched together must share {key!r}: got {[r[key] for r in rows]}")
+        else:
+            out[key] = value
+    return out
+
+
+def _row_inputs(row: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v.cpu().clone() if isinstance(v, torch.Tensor) else v for k, v in row.items()}
 
 
 def _check_model(model: Any) -> None:
@@ -41,8 +69,12 @@ def _check_model(model: Any) -> None:
             "model must offer encode(obs), velocity(x, t, cond), horizon and action_dim "
             f"(the FlowModel protocol), got {type(model).__name__}"
         )
-    sizes = {"horizon": model.horizon, "action_dim": model.action_dim,
-             "chunk_length": getattr(model, "chunk_length", model.horizon), "n_obs_steps": getattr(model, "n_obs_steps", 1)}
+    sizes = {
+        "horizon": model.horizon,
+        "action_dim": model.action_dim,
+        "chunk_length": getattr(model, "chunk_length", model.horizon),
+        "n_obs_steps": getattr(model, "n_obs_steps", 1),
+    }
     for name, value in sizes.items():
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"model.{name} must be an int >= 1, got {value!r}")
@@ -95,9 +127,12 @@ class FlowPolicy:
         if len(set(self.tasks)) != len(self.tasks) or not all(isinstance(t, str) and t for t in self.tasks):
             raise ValueError(f"tasks must be distinct non-empty strings, got {list(self.tasks)}")
         if state_index is not None and (
-            not len(state_index) or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in state_index)
+            not len(state_index)
+            or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in state_index)
         ):
-            raise ValueError(f"state_index must be None or a non-empty list of column indices >= 0, got {state_index!r}")
+            raise ValueError(
+                f"state_index must be None or a non-empty list of column indices >= 0, got {state_index!r}"
+            )
         self.state_index = None if state_index is None else tuple(state_index)
         if isinstance(model, nn.Module):
             if device is not None:
@@ -180,7 +215,9 @@ class FlowPolicy:
             chunk, stats = self._predict(obs, self._solver, self._generator, history=tuple(self._history))
             self.chunk_stats.append(stats)
             if chunk.ndim != 2:
-                raise ValueError(f"act() takes one unbatched observation (state [S]), got state {np.shape(obs['state'])}")
+                raise ValueError(
+                    f"act() takes one unbatched observation (state [S]), got state {np.shape(obs['state'])}"
+                )
             self._queue.extend(chunk[: self.n_action_steps])
         return self._queue.popleft()
 
@@ -189,7 +226,9 @@ class FlowPolicy:
 
         ``solver`` overrides the policy's solver for this call only. Records a :class:`ChunkStats`.
         """
-        chunk, stats = self._predict(obs, self._resolve(solver) if solver is not None else self._solver, self._generator)
+        chunk, stats = self._predict(
+            obs, self._resolve(solver) if solver is not None else self._solver, self._generator
+        )
         self.chunk_stats.append(stats)
         return chunk
 
@@ -208,6 +247,81 @@ class FlowPolicy:
         for _ in range(n):
             self._predict(obs, self._solver, generator)
 
+    # ---------------------------------------------------------- many episodes
+    def predict_rows(
+        self,
+        observations: Sequence[Mapping[str, Any]],
+        generators: Sequence[torch.Generator],
+        *,
+        histories: Sequence[Sequence[Mapping[str, Any]]] | None = None,
+        record: bool = False,
+    ) -> list[RowChunk]:
+        """One chunk for each of several episodes in one batched encode and solve: row ``i`` is observation ``i``
+        with noise drawn from ``generators[i]``, as :meth:`act` draws it, so a per-sample solver gives every row
+        the chunk it gets alone (``run --batch``). A ``"shared"`` solver (RK45's one batch state) solves each row
+        alone; a ``"min"`` one (ProbeFlow ``batch=min``) couples the rows by design. Times are the batch's."""
+        if len(observations) != len(generators) or not observations:
+            raise ValueError(f"one generator per observation, got {len(observations)} and {len(generators)}")
+        device, solver = self.device, self._solver
+        with torch.inference_mode():
+            start = clock(device)
+            rows = [
+                self._to_batch(o)[0] if self.n_obs_steps == 1 else self._stack(h)[0]
+                for o, h in zip(observations, histories or [(o,) for o in observations])
+            ]
+            batch = _concat_rows(rows)
+            cond = self.model.encode(batch)
+            encoded = clock(device)
+            noise = [torch.randn((1, self.horizon, self.action_dim), generator=g) for g in generators]
+            x0 = torch.cat(noise).to(device)
+            solve_start = clock(device)
+            outs = self._solve_rows(solver, x0, cond)
+            solved = clock(device)
+            x1 = torch.cat([o.x1 for o in outs]) if len(outs) > 1 else outs[0].x1
+            x1 = (
+                self._decode(x1)
+                if self._decode is not None
+                else (self.normalizer.unnormalize_action(x1) if self.normalizer is not None else x1)
+            )
+            chunks = x1.float().cpu().numpy()
+            end = clock(device)
+        return [
+            RowChunk(
+                chunks[i],
+                self._row_stats(outs, i, (encoded - start, solved - solve_start, end - start)),
+                {"obs": _row_inputs(rows[i]), "x0": noise[i].clone()} if record else None,
+            )
+            for i in range(len(rows))
+        ]
+
+    def _solve_rows(self, solver: Solver, x0: torch.Tensor, cond: Any) -> list[Any]:
+        """One solve of the batch, or one per row for a solver whose batch is one ODE state (``"shared"``)."""
+        if solver.batch_rule != "shared" or x0.shape[0] == 1:
+            return [solver.solve(self._velocity(), x0, cond)]
+        from probeflow_eval import _tree
+
+        return [
+            solver.solve(self._velocity(), x0[i : i + 1], _tree.take(cond, torch.tensor([i], device=x0.device)))
+            for i in range(x0.shape[0])
+        ]
+
+    @staticmethod
+    def _row_stats(outs: list[Any], i: int, ms: tuple[float, float, float]) -> ChunkStats:
+        out, row = (outs[0], i) if len(outs) == 1 else (outs[i], 0)
+        sim = float(out.similarity[row])
+        # the sequential calls this row's solve takes alone: a per-sample solve evaluates a row once per call
+        calls = int(out.calls) if len(outs) > 1 or out.x1.shape[0] == 1 else int(out.nfe[row])
+        return ChunkStats(
+            encoder_ms=ms[0],
+            solver_ms=ms[1],
+            total_ms=ms[2],
+            nfe=float(out.nfe[row]),
+            steps=float(out.steps[row]),
+            similarity=sim if math.isfinite(sim) else math.nan,
+            calls=calls,
+            batch=int(sum(o.x1.shape[0] for o in outs)),
+        )
+
     # -------------------------------------------------------------- the work
     def _velocity(self) -> Callable[..., torch.Tensor]:
         should_stop, velocity = self.should_stop, self.model.velocity
@@ -221,8 +335,13 @@ class FlowPolicy:
 
         return cancellable
 
-    def _predict(self, obs: Mapping[str, Any], solver: Solver, generator: torch.Generator,
-                 history: Sequence[Mapping[str, Any]] = ()) -> tuple[np.ndarray, ChunkStats]:
+    def _predict(
+        self,
+        obs: Mapping[str, Any],
+        solver: Solver,
+        generator: torch.Generator,
+        history: Sequence[Mapping[str, Any]] = (),
+    ) -> tuple[np.ndarray, ChunkStats]:
         device = self.device
         with torch.inference_mode():
             start = clock(device)
@@ -232,8 +351,12 @@ class FlowPolicy:
             b = batch["state"].shape[0]
             x0 = torch.randn((b, self.horizon, self.action_dim), generator=generator).to(device)
             if self.recorded_inputs is not None and generator is self._generator:  # not warmup's
-                self.recorded_inputs.append({"obs": {k: v.cpu().clone() if isinstance(v, torch.Tensor) else v
-                                                     for k, v in batch.items()}, "x0": x0.cpu().clone()})
+                self.recorded_inputs.append(
+                    {
+                        "obs": {k: v.cpu().clone() if isinstance(v, torch.Tensor) else v for k, v in batch.items()},
+                        "x0": x0.cpu().clone(),
+                    }
+                )
             solve_start = clock(device)
             out = solver.solve(self._velocity(), x0, cond)
             solved = clock(device)
@@ -258,11 +381,13 @@ class FlowPolicy:
     def _stack(self, history: Sequence[Mapping[str, Any]]) -> tuple[dict[str, Any], bool]:
         """The last ``n_obs_steps`` observations, oldest first, as one batch with a time axis after the batch axis;
         an episode's first steps repeat its first observation (as LeRobot's and diffusion_policy's queues do)."""
-        batches = [self._to_batch(o) for o in history[-self.n_obs_steps:]]
+        batches = [self._to_batch(o) for o in history[-self.n_obs_steps :]]
         batches = [batches[0]] * (self.n_obs_steps - len(batches)) + batches
         latest, unbatched = batches[-1]
-        stacked = {k: torch.stack([b[k] for b, _ in batches], dim=1) if isinstance(v, torch.Tensor) else v
-                   for k, v in latest.items()}
+        stacked = {
+            k: torch.stack([b[k] for b, _ in batches], dim=1) if isinstance(v, torch.Tensor) else v
+            for k, v in latest.items()
+        }
         return stacked, unbatched
 
     def _to_batch(self, obs: Mapping[str, Any]) -> tuple[dict[str, Any], bool]:
@@ -276,11 +401,15 @@ class FlowPolicy:
             state = state[None]
         if self.state_index is not None:
             if state.shape[1] <= max(self.state_index):
-                raise ValueError(f"obs['state'] has {state.shape[1]} dims; the policy reads column {max(self.state_index)}")
+                raise ValueError(
+                    f"obs['state'] has {state.shape[1]} dims; the policy reads column {max(self.state_index)}"
+                )
             state = state[:, list(self.state_index)]
         if self.normalizer is not None:
             if state.shape[1] != self.normalizer.state_dim:
-                raise ValueError(f"obs['state'] has {state.shape[1]} dims, the policy expects {self.normalizer.state_dim}")
+                raise ValueError(
+                    f"obs['state'] has {state.shape[1]} dims, the policy expects {self.normalizer.state_dim}"
+                )
             state = self.normalizer.normalize_state(state)
         batch: dict[str, Any] = {"state": state}
         for key in obs:  # every camera: pixels, pixels_wrist, ...
@@ -296,7 +425,11 @@ class FlowPolicy:
             index = torch.as_tensor(obs["task_index"], dtype=torch.int64, device=self.device)
             batch["task_index"] = index.expand(state.shape[0]) if index.ndim == 0 else index.reshape(state.shape[0])
         elif self.task is not None and self.tasks:
-            batch["task_index"] = torch.full((state.shape[0],), self.tasks.index(self.task), dtype=torch.int64, device=self.device)
+            batch["task_index"] = torch.full(
+                (state.shape[0],), self.tasks.index(self.task), dtype=torch.int64, device=self.device
+            )
         elif getattr(self.model, "requires_task_index", False):
-            raise ValueError(f"this policy conditions on the task; call reset(task=...) with one of: {', '.join(self.tasks)}")
+            raise ValueError(
+                f"this policy conditions on the task; call reset(task=...) with one of: {', '.join(self.tasks)}"
+            )
         return batch, unbatched

@@ -145,11 +145,32 @@ class ModelConfig:
         return cls(data["arch"], config_from_dict(EncoderConfig, data["encoder"]), config_from_dict(head_cls.Config, data["head"]))
 
 
+# ----------------------------------------------------------------- layers
+class RowLinear(nn.Linear):
+    """``nn.Linear`` whose result for a row does not depend on how many rows are in the batch.
+
+    For a 2-d input torch computes one row with a matrix-vector kernel and several with a matrix-matrix one, whose
+    float32 sums round differently (by ~1e-6), so an episode's actions would depend on which other episodes
+    shared its batch. Here a 2-d input is multiplied row by row in one ``baddbmm`` (a batch of 1-row products,
+    the same arithmetic as a batch of one), so a batched evaluation (``run --batch``) gives every episode the
+    result it gets alone, and batch 1 is unchanged. Inputs with more dims (a chunk's ``[B, H, width]``) already
+    run one matrix-matrix product per row block. Same parameters and state dict as ``nn.Linear``.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 2 or x.shape[0] == 1:
+            return super().forward(x)
+        rows, weight = x.shape[0], self.weight.t().expand(x.shape[0], -1, -1)
+        if self.bias is None:
+            return torch.bmm(x[:, None], weight)[:, 0]
+        return torch.baddbmm(self.bias.expand(rows, 1, -1), x[:, None], weight)[:, 0]
+
+
 # ----------------------------------------------------------------- encoders
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes, sizes[1:])):
-        layers.append(nn.Linear(a, b))
+        layers.append(RowLinear(a, b))
         if i < len(sizes) - 2:
             layers.append(nn.SiLU())
     return nn.Sequential(*layers)
@@ -235,8 +256,8 @@ class _FiLMBlock(nn.Module):
     def __init__(self, width: int) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(width)
-        self.fc1, self.fc2 = nn.Linear(width, width), nn.Linear(width, width)
-        self.film = nn.Linear(width, 2 * width)
+        self.fc1, self.fc2 = RowLinear(width, width), RowLinear(width, width)
+        self.film = RowLinear(width, 2 * width)
         nn.init.zeros_(self.film.weight)  # starts as the identity modulation
         nn.init.zeros_(self.film.bias)
 
@@ -256,12 +277,12 @@ class FiLMMLPHead(Head):
         super().__init__()
         self.config = c = config
         flat = c.horizon * c.action_dim
-        self.inp = nn.Linear(flat, c.width)
+        self.inp = RowLinear(flat, c.width)
         self.time = _mlp([c.time_dim, c.width, c.width])
-        self.cond = nn.Linear(c.cond_dim, c.width)
+        self.cond = RowLinear(c.cond_dim, c.width)
         self.blocks = nn.ModuleList(_FiLMBlock(c.width) for _ in range(c.blocks))
         self.out_norm = nn.LayerNorm(c.width)
-        self.out = nn.Linear(c.width, flat)
+        self.out = RowLinear(c.width, flat)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
@@ -286,11 +307,11 @@ class _DiTBlock(nn.Module):
         super().__init__()
         self.heads = heads
         self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
-        self.qkv, self.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
+        self.qkv, self.proj = RowLinear(width, 3 * width), RowLinear(width, width)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
         hidden = int(width * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
-        self.ada = nn.Linear(width, 6 * width)
+        self.mlp = nn.Sequential(RowLinear(width, hidden), nn.GELU(approximate="tanh"), RowLinear(hidden, width))
+        self.ada = RowLinear(width, 6 * width)
         nn.init.zeros_(self.ada.weight)  # adaLN-Zero: every block starts as the identity
         nn.init.zeros_(self.ada.bias)
 
@@ -312,14 +333,14 @@ class DiTHead(Head):
     def __init__(self, config: DiTConfig) -> None:
         super().__init__()
         self.config = c = config
-        self.inp = nn.Linear(c.action_dim, c.width)
+        self.inp = RowLinear(c.action_dim, c.width)
         self.pos = nn.Parameter(torch.randn(1, c.horizon, c.width) * 0.02)
         self.time = _mlp([c.time_dim, c.width, c.width])
-        self.cond = nn.Linear(c.cond_dim, c.width)
+        self.cond = RowLinear(c.cond_dim, c.width)
         self.blocks = nn.ModuleList(_DiTBlock(c.width, c.heads, c.mlp_ratio) for _ in range(c.layers))
         self.out_norm = nn.LayerNorm(c.width, elementwise_affine=False, eps=1e-6)
-        self.out_ada = nn.Linear(c.width, 2 * c.width)
-        self.out = nn.Linear(c.width, c.action_dim)
+        self.out_ada = RowLinear(c.width, 2 * c.width)
+        self.out = RowLinear(c.width, c.action_dim)
         for layer in (self.out_ada, self.out):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)

@@ -21,7 +21,11 @@ from probeflow_eval.solvers import Solver, make_solver
 
 #: The paper's comparison set (Table I): fixed Euler 50/20/10/3, AB2-10, RK45 and ProbeFlow's defaults.
 DEFAULT_SOLVERS = ("euler:n=50", "euler:n=20", "euler:n=10", "euler:n=3", "ab2:n=10", "rk45", "probeflow")
-MAX_EPISODES, MAX_SEED = 1000, 99  # scene seeds are seed * 1000 + episode (see run.episode.episode_seed)
+MAX_EPISODES, MAX_SEED, MAX_BATCH = (
+    1000,
+    99,
+    256,
+)  # scene seeds are seed * 1000 + episode (see run.episode.episode_seed)
 
 
 def _field(default: Any, flag: str, help: str, **kwargs: Any) -> Any:
@@ -80,6 +84,12 @@ class RunConfig:
     max_steps: int | None = _field(
         None, "--max-steps", "env step limit per episode (default: the protocol's for the suite; MetaWorld 500)"
     )
+    batch: int = _field(
+        1,
+        "--batch",
+        "episodes of a unit in flight per worker behind one batched policy call (same records for per-sample "
+        "solvers; chunk ms become the batched call's); 1: one at a time, the paper's latency setting",
+    )
     protocol: str = _field(
         "",
         "--protocol",
@@ -121,6 +131,7 @@ class RunConfig:
         videos: int | None = None,
         record_chunks: bool | None = None,
         protocol: str | None = None,
+        batch: int | None = None,
     ) -> RunConfig:
         """Raw values as a user gives them (comma lists, spec strings) -> a checked config; None is "not given",
         which takes the field's default.
@@ -142,6 +153,7 @@ class RunConfig:
             videos=videos,
             record_chunks=record_chunks,
             protocol=protocol,
+            batch=batch,
         )
         given = {k: v for k, v in raw.items() if v is not None}
         suite_obj = get_suite(given.get("suite", _DEFAULTS["suite"]))  # an unknown suite is named before anything else
@@ -192,6 +204,8 @@ class RunConfig:
         """JSON of the settings, solvers as the user spelled them (``identity`` is what resuming compares)."""
         data: dict[str, Any] = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         data.update(tasks=list(self.tasks), seeds=list(self.seeds), solvers=[c.label for c in self.solvers])
+        if data["batch"] == 1:
+            del data["batch"]  # absent means 1, so run directories made before the option still resume
         for name in ("videos", "record_chunks"):
             if not data[name]:
                 del data[name]  # absent means off, so run directories made before the option still resume
@@ -218,6 +232,8 @@ class RunConfig:
                 flags.append((flag, ",".join(map(str, value))))
             elif f.name == "videos":
                 flags.append((flag, value or None))  # off is no flag, as before the option existed
+            elif f.name == "batch":
+                flags.append((flag, value if value != 1 else None))
             else:
                 flags.append((flag, value))
         return flags
@@ -344,6 +360,8 @@ def _check_counts(c: RunConfig) -> None:
         raise ValueError("seeds must list at least one seed, e.g. 0,1,2,3,4")
     if len(set(c.seeds)) != len(c.seeds) or any(not is_int(s) or not 0 <= s <= MAX_SEED for s in c.seeds):
         raise ValueError(f"seeds must be distinct ints in 0..{MAX_SEED}, got {list(c.seeds)}")
+    if not is_int(c.batch) or not 1 <= c.batch <= MAX_BATCH:
+        raise ValueError(f"--batch must be an int in 1..{MAX_BATCH}, got {c.batch!r}")
     if not is_int(c.max_steps) or c.max_steps < 1:
         raise ValueError(f"--max-steps must be an int >= 1, got {c.max_steps!r}")
     if not isinstance(c.record_chunks, bool):

@@ -72,7 +72,7 @@ def run_episode(
     the episode raises :class:`EpisodeCancelled`.
     """
     scene, name = episode_seed(seed, episode), f"{task} seed {seed} episode {episode} under {solver}"
-    started, tally, error, failure = time.perf_counter(), _Tally(), None, None
+    started, tally, error, failure = time.perf_counter(), Tally(), None, None
     if should_stop is not None and hasattr(policy, "should_stop"):
         policy.should_stop = should_stop  # a long solve (RK45 on a VLA, many steps) is cancelled mid-chunk too
     try:
@@ -84,7 +84,7 @@ def run_episode(
         failure, tally.success = f"{type(err).__name__}: {err}", False
     except Exception as err:  # noqa: BLE001 - a machine fault is recorded as an error, not an outcome
         error, tally.success = f"{type(err).__name__}: {err}", False
-    return _record(
+    return record_of(
         policy.chunk_stats,
         suite=suite,
         task=task,
@@ -101,7 +101,7 @@ def run_episode(
 
 
 @dataclasses.dataclass
-class _Tally:
+class Tally:
     """What an episode got to before it ended or raised."""
 
     steps: int = 0
@@ -112,7 +112,7 @@ class _Tally:
 def _roll(
     env: Any,
     policy: Policy,
-    tally: _Tally,
+    tally: Tally,
     scene: int,
     name: str,
     on_frame: Callable[[np.ndarray], None] | None,
@@ -140,8 +140,11 @@ def _roll(
             return
 
 
-def _record(stats: list[ChunkStatsLike], **fields: Any) -> EpisodeRecord:
+def record_of(stats: list[ChunkStatsLike], **fields: Any) -> EpisodeRecord:
+    """The record of an episode from its chunks' stats (``run_episode`` and ``run --batch`` both)."""
+    batches = tuple(int(getattr(s, "batch", 1)) for s in stats)
     return EpisodeRecord(
+        chunk_batch=batches if any(b != 1 for b in batches) else (),
         chunks=len(stats),
         nfe=_mean([s.nfe for s in stats]),
         steps=_mean([s.steps for s in stats]),

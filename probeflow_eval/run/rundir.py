@@ -281,10 +281,13 @@ class RunDir:
         self.records.append(record)
         self.done.add(record.key())
 
-    def write_summary(self, summaries: Iterable[Any]) -> None:
-        write_atomic(
-            self.path / SUMMARY, dumps({"solvers": [dataclasses.asdict(s) for s in summaries]}, indent=2) + "\n"
-        )
+    def write_summary(self, summaries: Iterable[Any], throughput: dict[str, Any] | None = None) -> None:
+        """``summary.json``: every solver's summary, and the throughput of the command that wrote it (episodes
+        it ran, its wall time, episodes per minute, batch and workers)."""
+        data: dict[str, Any] = {"solvers": [dataclasses.asdict(s) for s in summaries]}
+        if throughput is not None:
+            data["throughput"] = throughput
+        write_atomic(self.path / SUMMARY, dumps(data, indent=2) + "\n")
 
     def close(self) -> None:
         if self._episodes_fd is not None:

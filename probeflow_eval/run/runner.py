@@ -7,6 +7,7 @@ display for videos) is refused with nothing on disk, instead of becoming an erro
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -56,14 +57,27 @@ def evaluate(
     elif worker is not None:
         worker.close()
     with RunDir.open(out, config) as run, Interrupt() as interrupt, _Progress(config, run, progress) as bar:
+        ran, started = [0], time.perf_counter()
 
         def emit(rec: EpisodeRecord) -> None:
             run.append(rec)
             bar.update(rec)
+            ran[0] += 1
 
         runner.run(config, make_units(config, run.done), run.done, emit, interrupt)
         summaries = summarize(run.records, labels=run.labels, order=config.specs)
-        run.write_summary(summaries)
+        wall = time.perf_counter() - started
+        run.write_summary(
+            summaries,
+            throughput={
+                "episodes": ran[0],
+                "wall_s": wall,
+                "episodes_per_minute": 60 * ran[0] / wall if ran[0] else None,
+                "batch": config.batch,
+                "workers": workers,
+                "backend": backend,
+            },
+        )
         if interrupt.signum is not None:
             raise RunInterrupted(interrupt.signum, len(run.done), _total(config))
     errors = [r for r in run.records if r.is_error]

@@ -84,40 +84,68 @@ class Worker:
             rename_map={} if self.protocol.rename_map == "empty" else None,
         )
         self.policy.warmup()
-        self.envs: dict[tuple[str, bool], Any] = {}
+        self.envs: dict[tuple[str, bool, int], Any] = {}
         self.video_dir = run_dir / "videos" if run_dir is not None and config.videos else None
         self.chunk_dir = run_dir if config.record_chunks else None
         if self.chunk_dir is not None:
             self.policy.recorded_inputs = []
 
     def _env(self, task: str, video: bool) -> Any:
+        return self.slot_env(task, video, 0)
+
+    def slot_env(self, task: str, video: bool, slot: int) -> Any:
+        """The env of ``task`` for batch slot ``slot`` (built once; slot 0 is the unbatched episodes' env)."""
         from probeflow_eval.envs import make_env
 
-        if (task, video) not in self.envs:
+        if (task, video, slot) not in self.envs:
             extra = {"render_mode": "rgb_array"} if video else {}
             options = self.protocol.env_options(
                 self.config.suite, task, self.env_options, any_image_size=self.info.any_image_size
             )
             options["max_episode_steps"] = self.config.max_steps  # the protocol's budget unless --max-steps
-            self.envs[task, video] = make_env(self.config.suite, task, **options, **extra)
-        return self.envs[task, video]
+            self.envs[task, video, slot] = make_env(self.config.suite, task, **options, **extra)
+        return self.envs[task, video, slot]
 
     def run(
         self, unit: Unit, done: frozenset[RecordKey], emit: Emit, should_stop: Callable[[], bool] = lambda: False
     ) -> None:
         """Every (episode, solver) of ``unit`` not in ``done``; raises EpisodeCancelled when told to stop."""
         c = self.config
+        if c.batch > 1:
+            return self._run_batched(unit, done, emit, should_stop)
         for episode in unit.episodes:
             for choice in c.solvers:
                 if (c.suite, unit.task, unit.seed, episode, choice.spec) not in done:
                     emit(self._episode(unit, episode, choice, should_stop))
+
+    def _run_batched(self, unit: Unit, done: frozenset[RecordKey], emit: Emit, should_stop: Callable[[], bool]) -> None:
+        """``--batch B``: each solver's episodes of the unit, B in flight at a time (``run.batched``)."""
+        from probeflow_eval.run.batched import BatchedUnit
+
+        c = self.config
+        for choice in c.solvers:
+            todo = [e for e in unit.episodes if (c.suite, unit.task, unit.seed, e, choice.spec) not in done]
+            if not todo:
+                continue
+            self.policy.solver = choice.solver
+            if self.chunk_dir is not None:
+                self.policy.recorded_inputs = None  # each slot keeps its own rows
+            batched = BatchedUnit(self, unit.task, unit.seed, choice.spec, c.batch, should_stop)
+
+            def finish(slot: Any, rec: EpisodeRecord, choice: Any = choice) -> None:
+                emit(self._files(unit, slot.episode, choice, rec, slot.frames, slot.inputs))
+
+            batched.run(todo, lambda e: self._wants_video(unit, e), finish)
+
+    def _wants_video(self, unit: Unit, episode: int) -> bool:
+        return self.video_dir is not None and unit.seed == self.config.seeds[0] and episode < self.config.videos
 
     def _episode(self, unit: Unit, episode: int, choice: Any, should_stop: Callable[[], bool]) -> EpisodeRecord:
         """One episode and the files that go with its record; a failed write makes the record an error."""
         from probeflow_eval.run.episode import run_episode
 
         c = self.config
-        video = self.video_dir is not None and unit.seed == c.seeds[0] and episode < c.videos
+        video = self._wants_video(unit, episode)
         frames: list = []
         self.policy.solver = choice.solver
         errored = functools.partial(
@@ -138,6 +166,13 @@ class Worker:
             on_frame=frames.append if video else None,
             should_stop=should_stop,
         )
+        return self._files(unit, episode, choice, rec, frames if video else None, self.policy.recorded_inputs)
+
+    def _files(
+        self, unit: Unit, episode: int, choice: Any, rec: EpisodeRecord, frames: list | None, inputs: list | None
+    ) -> EpisodeRecord:
+        """Write the episode's video and recorded chunks, then return its record (an error if a write failed)."""
+        video = frames is not None
         try:
             if video:
                 from probeflow_eval.video import write_video
@@ -147,9 +182,19 @@ class Worker:
             if self.chunk_dir is not None:  # before the record: a record on disk always has its chunks
                 from probeflow_eval.run.chunks import write_chunks
 
-                write_chunks(self.chunk_dir, rec.key(), self.policy.recorded_inputs)
+                write_chunks(self.chunk_dir, rec.key(), inputs)
         except OSError as err:  # a full disk: the episode's files are missing, so it has no usable record
-            return errored(wall_s=rec.wall_s, error=f"writing its files: {type(err).__name__}: {err}")
+            return dataclasses.replace(
+                EpisodeRecord.errored(
+                    suite=rec.suite,
+                    task=rec.task,
+                    seed=rec.seed,
+                    episode=rec.episode,
+                    solver=rec.solver,
+                    error=f"writing its files: {type(err).__name__}: {err}",
+                ),
+                wall_s=rec.wall_s,
+            )
         return rec
 
     def close(self) -> None:

@@ -84,6 +84,13 @@ class Solver(abc.ABC):
         True, "raise if the actions are NaN/inf (one host sync at the end of a solve)", omit_default=True
     )
 
+    @property
+    def batch_rule(self) -> str:
+        """How the rows of one solve depend on each other: ``"per_sample"`` (each row's result is what it gets
+        alone), ``"shared"`` (one ODE state for the batch, for speed: a batched evaluation solves each episode
+        alone) or ``"min"`` (coupled by design, ProbeFlow ``batch=min``: solved together, and said so)."""
+        return "per_sample"
+
     # ---------------------------------------------------------------- public
     def solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any = None) -> SolverOutput:
         """Solve a batch: every sample gets its own schedule where the solver is adaptive."""

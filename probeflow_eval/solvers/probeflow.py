@@ -32,6 +32,10 @@ class ProbeMixin:
     and ``batch`` options, and a ``steps_for(S) -> N`` method; this mixin does the rest.
     """
 
+    @property
+    def batch_rule(self) -> str:
+        return self.batch  # "per_sample" or "min" (one N for the batch, by design)
+
     def _solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
         b, pdt = x0.shape[0], self.probe_dt
         v_start = self._eval(velocity, x0, self._time(0.0, x0), cond)
@@ -86,7 +90,10 @@ class ProbeMixin:
             if k < active:
                 done.append(x[k:])
                 x, active, active_cond = x[:k], k, _tree.head(cond, k)
-            v = self._eval(velocity, x, dt[:k] * i, active_cond)
+            # each row's time i / N as a sample alone gets it (i * (1 / N) in double, then cast), so a row's
+            # result does not depend on the batch it is solved in (run --batch)
+            t = torch.tensor([i * (1.0 / m) for m in n[:k]], dtype=time_dtype(x), device=x.device)
+            v = self._eval(velocity, x, t, active_cond)
             x = torch.addcmul(x, v, dt[:k].view(shape))
             calls += 1
         done.append(x)

@@ -65,6 +65,10 @@ class RK45Solver(Solver):
             self.max_steps,
         )
 
+    @property
+    def batch_rule(self) -> str:
+        return "per_sample" if self.per_sample else "shared"
+
     def _solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
         if not self.per_sample:
             return self._solve_shared(velocity, x0, cond)

@@ -1,0 +1,188 @@
+"""Batched evaluation, ``run --batch B``: a worker keeps B episodes of its unit in flight behind one policy call.
+
+At every chunk boundary the episodes whose action queue is empty are encoded and solved in one batched call
+(:meth:`FlowPolicy.predict_rows`); when an episode ends, its slot takes the next episode of the unit, so short
+episodes never wait for long ones. Each episode keeps its own scene (its slot's env is reset with the episode's
+scene seed) and its own noise stream (a generator seeded with that seed, drawn as ``act`` draws it), and the
+bundled models compute every row as they compute it alone (``RowLinear``), so for every per-sample solver an
+episode's record is the one it gets at batch 1, whatever shares its batch: success, steps, per-chunk NFE, N and
+S. Only the times differ: a chunk's encoder / solver / total ms are its batched call's, and ``chunk_batch``
+says how many rows that call had. ProbeFlow ``batch=min`` couples the rows by design (one N from the batch's
+smallest S); RK45's shared step is solved per episode (``Solver.batch_rule``).
+
+What an exception means is the one rule of ``probeflow_eval.errors``, per episode: a policy failure in a batched
+solve is traced to its row by solving the rows again one at a time from the same noise; an env's error ends that
+episode only. A stop request cancels every episode in flight (they are rerun on resume).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from probeflow_eval.errors import PolicyFailure, SimulationDiverged
+from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.run.episode import EpisodeCancelled, Tally, episode_seed, record_of
+
+
+@dataclasses.dataclass
+class Slot:
+    """One episode in flight: its env, noise, queued actions and what it got to."""
+
+    episode: int
+    env: Any
+    generator: torch.Generator
+    obs: dict[str, Any]
+    instruction: str | None
+    started: float
+    frames: list[np.ndarray] | None
+    queue: collections.deque = dataclasses.field(default_factory=collections.deque)
+    history: collections.deque = dataclasses.field(default_factory=collections.deque)
+    stats: list[Any] = dataclasses.field(default_factory=list)
+    inputs: list[dict[str, Any]] | None = None
+    tally: Tally = dataclasses.field(default_factory=Tally)
+    error: str | None = None
+    failure: str | None = None
+    ended: bool = False
+
+    def observation(self) -> dict[str, Any]:
+        return self.obs if self.instruction is None else {**self.obs, "instruction": self.instruction}
+
+
+class BatchedUnit:
+    """The episodes of one unit under one solver, ``batch`` at a time in lockstep (see the module docstring)."""
+
+    def __init__(
+        self, worker: Any, task: str, seed: int, solver: str, batch: int, should_stop: Callable[[], bool]
+    ) -> None:
+        self.worker, self.task, self.seed, self.solver, self.batch = worker, task, seed, solver, batch
+        self.policy, self.should_stop = worker.policy, should_stop
+
+    def run(
+        self, episodes: list[int], video: Callable[[int], bool], finish: Callable[[Slot, EpisodeRecord], None]
+    ) -> None:
+        """Every episode in ``episodes``; ``finish(slot, record)`` is called as each one ends."""
+        pending, slots = collections.deque(episodes), [None] * min(self.batch, len(episodes))
+        self.policy.reset(seed=0, task=self.task)  # the task (index, name) every row shares; noise is per slot
+        self.policy.should_stop = self.should_stop
+        while pending or any(s is not None for s in slots):
+            for i, slot in enumerate(slots):
+                if slot is None and pending:
+                    slots[i] = self._start(i, pending.popleft(), video)
+            if self.should_stop():
+                raise EpisodeCancelled(f"{self.task} seed {self.seed}: {sum(s is not None for s in slots)} in flight")
+            active = [s for s in slots if s is not None and not s.ended]
+            if self.policy.n_obs_steps > 1:  # as act(): every observation joins the history, chunk or not
+                for s in active:
+                    s.history.append(s.observation())
+            self._refill([s for s in active if not s.queue])
+            for s in active:
+                if not s.ended:
+                    self._step(s)
+            for i, slot in enumerate(slots):
+                if slot is not None and slot.ended:
+                    finish(slot, self._record(slot))
+                    slots[i] = None
+
+    # ---------------------------------------------------------------- a slot's life
+    def _start(self, index: int, episode: int, video: Callable[[int], bool]) -> Slot:
+        scene, wants_video = episode_seed(self.seed, episode), video(episode)
+        slot = Slot(
+            episode,
+            None,
+            torch.Generator().manual_seed(scene),
+            {},
+            None,
+            time.perf_counter(),
+            [] if wants_video else None,
+            inputs=[] if self.worker.chunk_dir is not None else None,
+        )
+        slot.history = collections.deque(maxlen=self.policy.n_obs_steps)
+        try:
+            slot.env = self.worker.slot_env(self.task, wants_video, index)
+            slot.obs, info = slot.env.reset(seed=scene)
+            slot.instruction = info.get("instruction")
+            if slot.frames is not None:
+                slot.frames.append(slot.env.render())
+        except Exception as err:  # noqa: BLE001 - an env that cannot be built or reset: a machine error
+            slot.error, slot.ended = f"{type(err).__name__}: {err}", True
+        return slot
+
+    def _refill(self, needing: list[Slot]) -> None:
+        """One batched chunk for every slot with an empty queue; a policy failure is traced to its row."""
+        if not needing:
+            return
+        states = [s.generator.get_state() for s in needing]
+        try:
+            rows = self._predict(needing)
+        except PolicyFailure as err:
+            if len(needing) == 1:
+                needing[0].failure, needing[0].ended = f"{type(err).__name__}: {err}", True
+                return
+            for s, state in zip(needing, states):  # again, one row at a time from the same noise
+                s.generator.set_state(state)
+                try:
+                    self._queue(s, self._predict([s])[0])
+                except PolicyFailure as err:
+                    s.failure, s.ended = f"{type(err).__name__}: {err}", True
+            return
+        except Exception as err:  # noqa: BLE001 - not the policy's doing: every row's episode is an error
+            for s in needing:
+                s.error, s.ended = f"{type(err).__name__}: {err}", True
+            return
+        for s, row in zip(needing, rows):
+            self._queue(s, row)
+
+    def _predict(self, slots: list[Slot]) -> list[Any]:
+        return self.policy.predict_rows(
+            [s.observation() for s in slots],
+            [s.generator for s in slots],
+            histories=[tuple(s.history) for s in slots] if self.policy.n_obs_steps > 1 else None,
+            record=slots[0].inputs is not None,
+        )
+
+    def _queue(self, slot: Slot, row: Any) -> None:
+        slot.stats.append(row.stats)
+        if slot.inputs is not None:
+            slot.inputs.append(row.inputs)
+        slot.queue.extend(row.actions[: self.policy.n_action_steps])
+
+    def _step(self, slot: Slot) -> None:
+        try:
+            t0 = time.perf_counter()
+            obs, _, terminated, truncated, info = slot.env.step(slot.queue.popleft())
+            slot.tally.env_time += time.perf_counter() - t0
+            slot.tally.steps += 1
+            if slot.frames is not None:
+                slot.frames.append(slot.env.render())
+            slot.tally.success = slot.tally.success or bool(info.get("is_success", False))
+            if not np.all(np.isfinite(obs["state"])):
+                raise SimulationDiverged(f"the simulator returned a non-finite state at step {slot.tally.steps}")
+            slot.obs, slot.ended = obs, bool(terminated or truncated)
+        except PolicyFailure as err:
+            slot.failure, slot.ended = f"{type(err).__name__}: {err}", True
+        except Exception as err:  # noqa: BLE001 - a machine fault is recorded as an error, not an outcome
+            slot.error, slot.ended = f"{type(err).__name__}: {err}", True
+
+    def _record(self, slot: Slot) -> EpisodeRecord:
+        failed = slot.error is not None or slot.failure is not None
+        return record_of(
+            slot.stats,
+            suite=self.worker.config.suite,
+            task=self.task,
+            seed=self.seed,
+            episode=slot.episode,
+            solver=self.solver,
+            success=slot.tally.success and not failed,
+            env_steps=slot.tally.steps,
+            env_ms=1e3 * slot.tally.env_time / max(slot.tally.steps, 1),
+            wall_s=time.perf_counter() - slot.started,
+            error=slot.error,
+            failure=slot.failure,
+        )

@@ -1,8 +1,14 @@
-"""Evaluation throughput: episodes per minute with 1 vs 2 worker processes on the same units, side by side.
+"""Evaluation throughput of ``run --batch B``: episodes per minute for each B, side by side in one run.
 
-Also the runner's own overhead per episode: episode wall time minus env-step time minus policy time.
+The same config (default: MetaWorld MT10, the suite's bundled policy, 10 episodes, seed 0, the paper's solver
+set, 2 worker processes) runs once per batch size into its own directory. For each B it prints the wall time
+(whole command, worker start-up included), episodes per minute, the speed-up over B = 1, the policy's share of
+worker time (each chunk's batched call counted once) and the env's, and whether every record of a per-sample
+solver is the one B = 1 gave (success, steps, per-chunk NFE, N, S, calls; ProbeFlow ``batch=min`` couples a
+batch by design and is left out of that check).
 
-    python benchmarks/eval_throughput.py [--episodes 25] [--seeds 0,1,2,3]   (worker start-up is ~3 s: keep runs long)
+    MUJOCO_GL=egl .venv/bin/python benchmarks/eval_throughput.py                      # B = 1, 4, 16; ~6 min
+    .venv/bin/python benchmarks/eval_throughput.py --batches 1,8 --tasks reach-v3 --workers 1
 """
 
 from __future__ import annotations
@@ -12,58 +18,72 @@ import json
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from probeflow_eval.run import RunConfig, evaluate
+from probeflow_eval.run.config import DEFAULT_SOLVERS
+from probeflow_eval.solvers import make_solver
+
+OUTCOME = ("success", "env_steps", "chunks", "nfe", "steps", "calls", "similarity", "chunk_nfe", "chunk_steps",
+           "chunk_calls", "chunk_similarity", "error", "failure")  # fmt: skip
+
+
+def measure(config: RunConfig, out: Path, workers: int) -> dict[str, Any]:
+    start = time.perf_counter()
+    evaluate(config, out, workers=workers, progress=False)
+    wall = time.perf_counter() - start
+    records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    policy_s = sum(_policy_s(r) for r in records)
+    env_s = sum((r["env_ms"] or 0) * r["env_steps"] for r in records) / 1e3
+    return {"wall": wall, "records": records, "policy_share": policy_s / (wall * workers),
+            "env_share": env_s / (wall * workers)}  # fmt: skip
+
+
+def _policy_s(record: dict[str, Any]) -> float:
+    """Policy seconds of one episode, each batched call split over its rows (so a call is counted once)."""
+    if record["total_ms"] is None or not record["chunks"]:
+        return 0.0
+    rows = record.get("chunk_batch") or [1] * record["chunks"]
+    return record["total_ms"] * sum(1 / b for b in rows) / 1e3
+
+
+def outcomes(records: list[dict[str, Any]]) -> dict[tuple, dict[str, Any]]:
+    per_sample = {r["solver"] for r in records if make_solver(r["solver"]).batch_rule != "min"}
+    return {(r["task"], r["seed"], r["episode"], r["solver"]): {k: r.get(k) for k in OUTCOME}
+            for r in records if r["solver"] in per_sample}  # fmt: skip
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy", default="metaworld_wall_multimodal")
-    parser.add_argument("--tasks", default="reach-wall-v3,pick-place-wall-v3")
-    parser.add_argument("--solver", default="euler:n=10")
-    parser.add_argument("--episodes", type=int, default=25)
-    parser.add_argument("--seeds", default="0,1,2,3")
+    parser.add_argument("--policy", default=None, help="default: the suite's bundled policy for the tasks")
+    parser.add_argument("--tasks", default="mt10")
+    parser.add_argument("--solvers", default=";".join(DEFAULT_SOLVERS), help="';'-separated specs")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--batches", default="1,4,16")
+    parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
-    config = RunConfig.resolve(
-        suite="metaworld_mt50",
-        tasks=args.tasks,
-        policy=args.policy,
-        solvers=[args.solver],
-        episodes=args.episodes,
-        seeds=args.seeds,
-    )
+    batches = [int(b) for b in args.batches.split(",")]
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for workers in (1, 2):
-            out = Path(tmp) / f"w{workers}"
-            start = time.perf_counter()
-            evaluate(config, out, workers=workers, progress=False)
-            wall = time.perf_counter() - start
-            records = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-            rows[workers] = (wall, records)
-    n = len(rows[1][1])
+        for batch in batches:
+            config = RunConfig.resolve(tasks=args.tasks, policy=args.policy, solvers=args.solvers.split(";"),
+                                       episodes=args.episodes, seeds=args.seeds, batch=batch)  # fmt: skip
+            rows[batch] = measure(config, Path(tmp) / f"b{batch}", args.workers)
+            print(f"B = {batch}: {rows[batch]['wall']:.1f} s", flush=True)
+    n, base = len(rows[batches[0]]["records"]), rows[batches[0]]
     print(
-        f"{n} episodes ({args.tasks}, {args.solver}, seeds {args.seeds} x {args.episodes}), "
-        "whole command incl. start-up"
+        f"\n{n} episodes ({config.policy}, tasks {args.tasks}, {args.episodes} episodes x seeds {args.seeds}, "
+        f"{len(config.solvers)} solvers), {args.workers} worker(s); wall time of the whole command"
     )
-    print("| workers | wall s | episodes / min |")
-    print("|---:|---:|---:|")
-    for workers, (wall, _) in rows.items():
-        print(f"| {workers} | {wall:.1f} | {60 * n / wall:.1f} |")
-    print(f"speed-up 2 vs 1 workers: {rows[1][0] / rows[2][0]:.2f}x")
-    recs = rows[1][1]
-    episode_s = sum(r["wall_s"] for r in recs)
-    env_s = sum(r["env_ms"] * r["env_steps"] for r in recs) / 1e3
-    policy_s = sum(r["total_ms"] * r["chunks"] for r in recs if r["total_ms"] is not None) / 1e3
-    other = episode_s - env_s - policy_s
-    print(
-        f"1 worker, per episode: {1e3 * episode_s / n:.1f} ms wall = env {1e3 * env_s / n:.1f} + policy "
-        f"{1e3 * policy_s / n:.1f} + runner/other {1e3 * other / n:.1f} ms ({100 * other / episode_s:.1f}%)"
-    )
-    same = sorted((r["task"], r["seed"], r["episode"], r["success"], r["env_steps"]) for r in rows[1][1]) == sorted(
-        (r["task"], r["seed"], r["episode"], r["success"], r["env_steps"]) for r in rows[2][1]
-    )
-    print(f"identical episodes with 1 and 2 workers: {same}")
+    print("| B | wall s | episodes / min | speed-up vs B = 1 | policy share | env share | records = B = 1 |")
+    print("|---:|---:|---:|---:|---:|---:|---|")
+    for batch, row in rows.items():
+        same = outcomes(row["records"]) == outcomes(base["records"])
+        print(
+            f"| {batch} | {row['wall']:.1f} | {60 * n / row['wall']:.1f} | {base['wall'] / row['wall']:.2f}x | "
+            f"{100 * row['policy_share']:.0f}% | {100 * row['env_share']:.0f}% | {'identical' if same else 'DIFFER'} |"
+        )
 
 
 if __name__ == "__main__":

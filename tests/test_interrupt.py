@@ -147,6 +147,27 @@ def test_sigterm_to_the_main_process_leaves_no_worker(checkpoint, tmp_path, unin
     assert resumed == uninterrupted
 
 
+@pytest.mark.slow
+def test_ctrl_c_stops_a_batched_two_worker_run_and_resuming_gives_the_batch_1_records(
+    checkpoint, tmp_path, uninterrupted
+):
+    """The episodes in flight in every slot are cancelled and rerun; records equal the unbatched run's."""
+    _, resumed = interrupt_and_resume(
+        checkpoint, tmp_path, lambda p: os.killpg(p.pid, signal.SIGINT), 130, "--workers", "2", "--batch", "3"
+    )
+    assert resumed == uninterrupted
+
+
+@pytest.mark.slow
+def test_sigterm_stops_a_batched_ray_run_and_resuming_gives_the_batch_1_records(checkpoint, tmp_path, uninterrupted):
+    pytest.importorskip("ray")
+    _, resumed = interrupt_and_resume(
+        checkpoint, tmp_path, lambda p: p.send_signal(signal.SIGTERM), 143, "--backend", "ray", "--workers", "2",
+        "--batch", "4",
+    )  # fmt: skip
+    assert resumed == uninterrupted
+
+
 def test_ctrl_c_stops_a_serial_run(checkpoint, tmp_path, uninterrupted):
     _, resumed = interrupt_and_resume(checkpoint, tmp_path, lambda p: os.killpg(p.pid, signal.SIGINT), 130)
     assert resumed == uninterrupted

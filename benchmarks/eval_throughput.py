@@ -85,6 +85,19 @@ def main() -> None:
             f"{100 * row['policy_share']:.0f}% | {100 * row['env_share']:.0f}% | {'identical' if same else 'DIFFER'} |"
         )
 
+    print_per_solver(rows)
+
+
+def print_per_solver(rows: dict[int, dict[str, Any]]) -> None:
+    """Policy seconds per solver at each B (a batched call counted once): where the batching gain comes from."""
+    solvers = list(dict.fromkeys(r["solver"] for r in next(iter(rows.values()))["records"]))
+    print("\npolicy seconds per solver (all workers)")
+    print("| solver | " + " | ".join(f"B = {b}" for b in rows) + " |")
+    print("|---|" + "---:|" * len(rows))
+    for spec in solvers:
+        cells = [sum(_policy_s(r) for r in row["records"] if r["solver"] == spec) for row in rows.values()]
+        print(f"| `{spec}` | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
+
 
 if __name__ == "__main__":
     main()

@@ -242,7 +242,11 @@ class RunConfig:
         """The run's first line: the protocol and what it sets for this suite (budget, images, seeds)."""
         from probeflow_eval.protocols import get_protocol
 
-        return get_protocol(self.protocol).describe(self.suite)
+        protocol = get_protocol(self.protocol)
+        line = protocol.describe(self.suite)
+        if self.max_steps != protocol.max_steps(self.suite):
+            line += f"; --max-steps {self.max_steps} replaces its budget"
+        return line + (f"; --batch {self.batch}" if self.batch > 1 else "")
 
     def command(self, out: Any) -> str:
         """The ``probeflow-eval run`` command that reproduces this run into ``out``."""

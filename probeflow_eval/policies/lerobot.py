@@ -220,8 +220,10 @@ class LeRobotSource:
             except ValueError as err:
                 unfit[suite] = str(err)
         horizon = chunk_length(config)
+        steps = config.get("num_steps") or config.get("num_inference_steps")  # smolvla / pi0, pi05, multi_task_dit
         return PolicyInfo(tasks=(), horizon=horizon, n_action_steps=min(int(config["n_action_steps"]), horizon),
-                          env_options=env_options, unfit=unfit, any_image_size=True)
+                          env_options=env_options, unfit=unfit, any_image_size=True,
+                          native_solver=f"euler:n={int(steps)}" if isinstance(steps, int) and steps > 0 else None)
 
     def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
              rename_map: dict[str, str] | None = None) -> Any:
@@ -309,15 +311,21 @@ class LeRobotFlowModel(nn.Module):
             if ours not in obs:
                 raise ValueError(f"obs has no {ours!r}, which this policy reads as {key}; make the env with {ours}=True")
             out[key] = obs[ours].movedim(-1, -3).float() / 255.0
-        out["task"] = [self.instruction(obs)] * state.shape[0]
+        out["task"] = self.instructions(obs, state.shape[0])
         return out
 
-    def instruction(self, obs: Mapping[str, Any]) -> str:
-        if isinstance(obs.get("instruction"), str):
-            return obs["instruction"]
-        if isinstance(obs.get("task"), str):
-            from probeflow_eval.envs import get_suite
+    def instructions(self, obs: Mapping[str, Any], rows: int) -> list[str]:
+        """One instruction per row: ``obs['instruction']`` (or the suite's instruction of ``obs['task']``), a
+        string for every row or a list of one per row (recorded chunks replayed offline)."""
+        for key in ("instruction", "task"):
+            value = obs.get(key)
+            texts = [value] * rows if isinstance(value, str) else value
+            if isinstance(texts, (list, tuple)) and len(texts) == rows and all(isinstance(t, str) for t in texts):
+                if key == "instruction":
+                    return list(texts)
+                from probeflow_eval.envs import get_suite
 
-            return get_suite(self.feed.suite).instruction(obs["task"])
-        raise ValueError("a LeRobot policy needs the instruction: reset(task=...) or obs['instruction']")
+                return [get_suite(self.feed.suite).instruction(t) for t in texts]
+        raise ValueError("a LeRobot policy needs the instruction: reset(task=...) or obs['instruction'], a string "
+                         f"or a list of one per row ({rows} rows)")
 

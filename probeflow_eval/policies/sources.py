@@ -32,6 +32,8 @@ class PolicyInfo:
     unfit: dict[str, str] = dataclasses.field(default_factory=dict)
     #: the policy resizes images itself (LeRobot's pre-processors), so a protocol may render any size
     any_image_size: bool = False
+    #: the solver the checkpoint was saved to decode with (a LeRobot config's ``num_steps``), when it says one
+    native_solver: str | None = None
 
     def env_options_for(self, suite: str) -> dict[str, Any]:
         """The options to build ``suite``'s envs with; a ValueError saying why for a suite it cannot be fed."""

@@ -10,12 +10,13 @@ The statistic is the mean chunk error or its 95th percentile (``--statistic p95`
 chunks are). The pick is then measured on the held-out seeds next to fixed Euler picked by the same rule.
 Families: ``euler`` (n), ``probeflow`` (epsilon, on a ``--base`` spec), ``probe_table`` (a monotone S -> N
 table fitted per S band: each band's N is the fewest Euler steps that bring 95 % of its chunks within a
-tolerance, for a grid of tolerances).
+tolerance, for a grid of tolerances), ``ab2`` (n) and ``dense_jump`` (n and t_jump).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -64,7 +65,11 @@ class SeedChunks:
     def __init__(self, replay: Replay, reference: str) -> None:
         self.replay = replay
         self.reference = replay.solve(make_solver(reference))[0]
-        self.euler = euler_errors(replay, self.reference)
+
+    @functools.cached_property
+    def euler(self) -> np.ndarray:
+        """[50, chunks]: Euler-1..50's error per chunk (1275 NFE per chunk: computed when first asked for)."""
+        return euler_errors(self.replay, self.reference)
 
     def measure(self, spec: str) -> Measured:
         x1, nfe, _ = self.replay.solve(make_solver(spec))
@@ -92,6 +97,16 @@ def _probe_table(data: SeedChunks, base: str) -> list[str]:
     similarity = _similarities(data.replay)
     tolerances = np.geomspace(data.euler[-1].mean(), data.euler[0].mean(), 16)
     return sorted({fit_table(similarity, data.euler, float(tol)) for tol in tolerances})
+
+
+@FAMILIES.register("ab2")
+def _ab2(data: SeedChunks, base: str) -> list[str]:
+    return [f"ab2:n={n}" for n in range(2, 21)]
+
+
+@FAMILIES.register("dense_jump")
+def _dense_jump(data: SeedChunks, base: str) -> list[str]:
+    return [f"dense_jump:n={n},t_jump={t:g}" for n in range(2, 13) for t in (0.5, 0.6, 0.7, 0.8)]
 
 
 def _similarities(replay: Replay) -> np.ndarray:

@@ -88,11 +88,13 @@ class Replay:
             self.x0 = chunks.x0.to(device)
 
     def solve(self, solver: Solver) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x1 [N, H, A], NFE [N] and steps [N] for every chunk, in batches."""
+        """x1 [N, H, A], NFE [N] and steps [N] for every chunk, in batches (with torch's fast batched kernels: a
+        chunk's result may differ from its batch-1 solve by float32 rounding)."""
         from probeflow_eval import _tree
+        from probeflow_eval.policies.models import batch_kernels
 
         outs = []
-        with torch.inference_mode():
+        with torch.inference_mode(), batch_kernels():
             for start in range(0, len(self.chunks), BATCH):
                 rows = torch.arange(start, min(start + BATCH, len(self.chunks)), device=self.x0.device)
                 outs.append(solver.solve(self.model.velocity, self.x0[rows], _tree.take(self.cond, rows)))

@@ -7,9 +7,11 @@ Heads are registered by name in :data:`ARCHITECTURES` (``film_mlp``, ``dit``); a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import typing
+from collections.abc import Iterator
 from typing import Any, ClassVar
 
 import torch
@@ -146,6 +148,21 @@ class ModelConfig:
 
 
 # ----------------------------------------------------------------- layers
+_ROW_INVARIANT = [True]
+
+
+@contextlib.contextmanager
+def batch_kernels() -> Iterator[None]:
+    """Inside: :class:`RowLinear` uses torch's matrix-matrix kernel, about 3x faster on large offline batches
+    (``fidelity`` and ``calibrate`` solve thousands of chunks at once), where a row's result may then move by
+    float32 rounding (~1e-6) with its batch. Closed-loop runs never enter it."""
+    _ROW_INVARIANT[0] = False
+    try:
+        yield
+    finally:
+        _ROW_INVARIANT[0] = True
+
+
 class RowLinear(nn.Linear):
     """``nn.Linear`` whose result for a row does not depend on how many rows are in the batch.
 
@@ -158,7 +175,7 @@ class RowLinear(nn.Linear):
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dim() != 2 or x.shape[0] == 1:
+        if x.dim() != 2 or x.shape[0] == 1 or not _ROW_INVARIANT[0]:
             return super().forward(x)
         rows, weight = x.shape[0], self.weight.t().expand(x.shape[0], -1, -1)
         if self.bias is None:

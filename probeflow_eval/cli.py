@@ -277,8 +277,17 @@ def report_markdown_command(
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a report (and its PNGs) already at --out"),
 ) -> None:
-    """Paper-style tables (and plots, with the `plots` extra) from stored results only."""
+    """Paper-style tables (and plots, with the `plots` extra) from stored results only; of a `recommend` output
+    directory, its whole story (offline screen, closed-loop evidence, the decision)."""
     from probeflow_eval.report import write_markdown
+
+    if len(runs) == 1 and (runs[0] / "recommend.json").is_file():
+        from probeflow_eval.recommend.report import write_report
+
+        if fidelity is not None or title is not None:
+            raise ValueError("a recommend directory's report takes no --fidelity or --title (it has its own)")
+        typer.echo(f"wrote {write_report(runs[0], out, overwrite=overwrite)}")
+        return
 
     given = {"title": title} if title is not None else {}  # the default lives in write_markdown
     path = write_markdown(list(runs), out, fidelity=fidelity, overwrite=overwrite, **given)
@@ -536,7 +545,7 @@ def fidelity_command(
 @boundary
 def calibrate_command(
     run: Path = typer.Argument(..., help="a run directory made with `probeflow-eval run --record-chunks`"),
-    family: str = typer.Option(..., "--family", help="euler, probeflow or probe_table"),
+    family: str = typer.Option(..., "--family", help="euler, probeflow, probe_table, ab2 or dense_jump"),
     tolerance: float | None = typer.Option(
         None, "--tolerance", help="the error statistic to meet (chunk RMS, normalised)"
     ),
@@ -572,6 +581,87 @@ def calibrate_command(
     )
     result = config.calibrate()
     typer.echo(markdown(result) + "\n\n" + result.chosen.spec)
+
+
+@app.command("recommend")
+@boundary
+def recommend_command(
+    policy: str | None = _run_option("policy"),
+    suite: str | None = _run_option("suite"),
+    tasks: str | None = _run_option("tasks"),
+    match: str | None = typer.Option(
+        None,
+        "--match",
+        help="match this reference's success for the fewest NFE (default objective; default REF: "
+        "the policy's own solver, else euler:n=50)",
+    ),
+    nfe_budget: float | None = typer.Option(None, "--nfe-budget", help="the best success within B NFE per chunk"),
+    ms_budget: float | None = typer.Option(
+        None, "--ms-budget", help="the best success within M ms per chunk (encoder + solver, batch 1, this machine)"
+    ),
+    reference: str | None = typer.Option(
+        None, "--reference", help="with a budget: the reference to reach (default: as for --match)"
+    ),
+    calibration_seeds: str | None = typer.Option(
+        None, "--calibration-seeds", help="seeds whose chunks the offline screen replays \\[default: 10,11]"
+    ),
+    confirm_seeds: str | None = typer.Option(
+        None, "--confirm-seeds", help="fresh seeds of the closed-loop confirmation \\[default: 0,1,2]"
+    ),
+    episodes: int | None = _run_option("episodes"),
+    max_steps: int | None = _run_option("max_steps"),
+    protocol: str | None = _run_option("protocol"),
+    max_candidates: int | None = typer.Option(
+        None, "--max-candidates", help="screened settings confirmed closed loop, at most \\[default: 4]"
+    ),
+    quick: bool = typer.Option(
+        False,
+        "--quick",
+        help="a smoke answer in minutes: 2 tasks x 3 episodes, one calibration and one confirmation seed",
+    ),
+    workers: int = _WORKERS,
+    out: Path = typer.Option(Path("runs/recommend"), "--out", help="output directory (rerunning resumes it)"),
+) -> None:
+    """Which solver for my policy: record chunks, screen every family offline, confirm closed loop on fresh seeds
+    against the cheapest fixed Euler, decide; the last line is the spec to use."""
+    from probeflow_eval.recommend import Recommendation, RecommendConfig, StageInterrupted
+    from probeflow_eval.run import RunErrors, RunInterrupted, make_backend
+
+    make_backend("local", workers)
+    config = RecommendConfig.resolve(
+        policy=policy,
+        suite=suite,
+        tasks=tasks,
+        match=match,
+        reference=reference,
+        nfe_budget=nfe_budget,
+        ms_budget=ms_budget,
+        calibration_seeds=calibration_seeds,
+        confirm_seeds=confirm_seeds,
+        episodes=episodes,
+        max_steps=max_steps,
+        protocol=protocol,
+        max_candidates=max_candidates,
+        quick=quick,
+    )
+    try:
+        decision = Recommendation(config, out, workers=workers, say=typer.echo).run()
+    except (RunInterrupted, StageInterrupted) as stop:
+        typer.echo(f"{stop}; resume with: {config.command(out, workers)}", err=True)
+        raise typer.Exit(stop.exit_code) from None
+    except RunErrors as errors:
+        typer.echo(
+            f"error: {' '.join(str(errors).split())}; fix the cause and resume: {config.command(out, workers)}",
+            err=True,
+        )
+        raise typer.Exit(EXIT_FAULT) from None
+    from probeflow_eval.recommend.report import evidence_table
+
+    typer.echo("\n" + evidence_table(decision) + "\n")
+    if config.quick:
+        typer.echo(f"{config.label()}: rerun without --quick for the evidence")
+    typer.echo(f"{decision.reason}. Report: {out / 'report.md'}")
+    typer.echo(decision.spec)
 
 
 def main() -> None:

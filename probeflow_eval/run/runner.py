@@ -51,7 +51,7 @@ def evaluate(
     check_output_dir(out)  # a file, a dangling link or a read-only disk in the way: refused before the preflight
     runner = make_backend(backend, workers, out)  # bad --backend / --workers: refused before anything is written
     set_single_thread()  # before the manifest, which records the thread count
-    worker = preflight(config, out) if _work_remains(config, out) else None
+    worker = preflight(config, out) if work_remains(config, out) else None
     if isinstance(runner, SerialBackend):
         runner.worker = worker  # the serial backend runs on the policy and env the preflight built
     elif worker is not None:
@@ -109,7 +109,7 @@ def preflight(config: RunConfig, out: Path) -> Worker:
     return worker
 
 
-def _work_remains(config: RunConfig, out: Path) -> bool:
+def work_remains(config: RunConfig, out: Path) -> bool:
     """False when ``out`` already holds an outcome for every episode of ``config`` (a rerun only prints)."""
     if not (out / MANIFEST).is_file():
         return True

@@ -255,3 +255,20 @@ def test_a_real_libero_episode_through_probeflow_eval_run(checkpoints, tmp_path)
 def test_a_real_metaworld_episode_through_probeflow_eval_run(metaworld_smolvla, tmp_path):
     pytest.importorskip("metaworld")
     _closed_loop(tmp_path, "metaworld_mt50", "reach-v3", metaworld_smolvla)
+
+
+@pytest.mark.sim
+def test_recommend_runs_a_lerobot_checkpoint_against_its_own_step_count(metaworld_smolvla, tmp_path):
+    """``recommend`` on a LeRobot checkpoint: its saved num_steps is the reference, every stage runs, and the last
+    line is the spec the decision names."""
+    pytest.importorskip("metaworld")
+    out = tmp_path / "rec"
+    args = ["recommend", "--policy", f"lerobot:{metaworld_smolvla}", "--suite", "metaworld_mt50", "--tasks", "reach-v3"]
+    args += ["--episodes", "1", "--max-steps", "16", "--calibration-seeds", "10", "--confirm-seeds", "0"]
+    res = CliRunner().invoke(app, [*args, "--max-candidates", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    request = json.loads((out / "recommend.json").read_text())["config"]
+    assert request["reference"] == "euler:n=10" and request["protocol"] == "lerobot"
+    decision = json.loads((out / "decision.json").read_text())
+    assert res.output.strip().splitlines()[-1] == decision["chosen"]
+    assert (out / "record" / "chunks").is_dir() and json.loads((out / "screen.json").read_text())["fit_chunks"] >= 2

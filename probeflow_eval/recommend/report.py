@@ -1,0 +1,215 @@
+"""The story of one ``recommend`` output directory, as markdown (``report markdown OUT``): the request and its
+command, each stage's wall time, the offline screen (plot and shortlist), the closed-loop evidence table, the
+decision and why, and as the last line the spec to use."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from probeflow_eval._io import make_dir, write_together
+from probeflow_eval.recommend.decide import Decision, Row, decide, percent
+from probeflow_eval.recommend.evidence import config_of, evidence, read_request
+
+ROLE_TEXT = {"reference": "reference", "euler": "fixed Euler (search rung)", "screened": "screened offline"}
+
+
+def decision_to_json(d: Decision) -> dict[str, Any]:
+    def paired(p: Any) -> dict[str, Any] | None:
+        return dataclasses.asdict(p) if p is not None else None
+
+    return {
+        "objective": dataclasses.asdict(d.objective),
+        "branch": d.branch,
+        "reference": d.reference.solver,
+        "comparator": d.comparator.solver,
+        "chosen": d.chosen.solver,
+        "chosen_label": d.chosen.label,
+        "reason": d.reason,
+        "rows": [
+            {
+                "solver": r.summary.solver,
+                "label": r.summary.label,
+                "role": r.role,
+                "episodes": r.summary.episodes,
+                "success": r.summary.success_mean,
+                "ci95": list(r.summary.success_ci95),
+                "nfe": r.summary.nfe,
+                "total_ms": r.summary.total_ms,
+                "versus_comparator": paired(r.versus_comparator),
+                "versus_reference": paired(r.versus_reference),
+                "eligible": r.eligible,
+                "why": r.why,
+            }
+            for r in d.rows
+        ],
+    }
+
+
+def evidence_table(d: Decision) -> str:
+    """The closed-loop table: every candidate on the same confirmation episodes, against E*."""
+    lines = [
+        f"| Solver | role | NFE | Total ms | Success % | 95% CI | vs `{d.comparator.label}`: Δ points "
+        "| wins / losses | McNemar p | eligible |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in sorted(d.rows, key=lambda r: (r.summary.nfe, r.summary.solver)):
+        lines.append(_row(r, d))
+    return "\n".join(lines)
+
+
+def _row(r: Row, d: Decision) -> str:
+    s, p = r.summary, r.versus_comparator
+    low, high = s.success_ci95
+    versus = f"{100 * p.difference:+.1f} | {p.a_only} / {p.b_only} | {p.p_value:.3g}" if p else "(E*) | |"
+    mark = "**chosen**" if s.solver == d.chosen.solver else ("yes" if r.eligible else "no")
+    return (
+        f"| `{s.label}` | {ROLE_TEXT.get(r.role, r.role)} | {s.nfe:.2f} | {s.total_ms:.2f} | {percent(s.success_mean)} "
+        f"| {percent(low)}–{percent(high)} | {versus} | {mark}: {r.why} |"
+    )
+
+
+def _stage_lines(out: Path) -> list[str]:
+    path = out / "stages.json"
+    times = json.loads(path.read_text()) if path.is_file() else {}
+    if not times:
+        return []
+    rows = [f"| {name} | {seconds / 60:.1f} |" for name, seconds in times.items()]
+    total = sum(times.values())
+    return ["| stage | wall min |", "|---|---:|", *rows, f"| all | {total / 60:.1f} |", ""]
+
+
+def _shortlist_lines(out: Path) -> list[str]:
+    path = out / "shortlist.json"
+    if not path.is_file():
+        return []
+    data = json.loads(path.read_text())
+    lines = [
+        "| Screened setting | family | why | fit NFE | fit error | held-out NFE | held-out error |",
+        "|---|---|---|---:|---:|---:|---:|",
+    ]
+    for p in data["picks"]:
+        test, fit = p.get("test") or {}, p["fit"]
+        lines.append(
+            f"| `{fit['spec']}` | {p['family']} | {p['why']} | {fit['nfe']:.2f} | {fit['error_mean']:.4g} "
+            f"| {test.get('nfe', math.nan):.2f} | {test.get('error_mean', math.nan):.4g} |"
+        )
+    if not data["picks"]:
+        lines = ["No screened setting beat fixed Euler offline, so the closed loop confirmed none."]
+    return lines + [""]
+
+
+def markdown(out: Path, plot: Path | None) -> str:
+    request = read_request(out)["config"]
+    decision = json.loads((out / "decision.json").read_text())
+    screen = json.loads((out / "screen.json").read_text())
+    config = config_of(read_request(out))
+    title = "QUICK smoke answer: " if request["quick"] else ""
+    d = _decision_of(out)
+    lines = [
+        f"# {title}which solver for `{request['policy']}` on `{request['suite']}`",
+        "",
+        f"Objective: {d.objective.describe()}; reference `{request['reference']}`; {len(request['tasks'])} task(s), "
+        f"{request['episodes']} episode(s) per task per seed, under protocol `{request['protocol']}`. Calibration "
+        f"seeds {request['calibration_seeds']} (chunks for the offline screen), confirmation seeds "
+        f"{request['confirm_seeds']} (the closed loop; never the calibration seeds).",
+        "",
+        f"Made with `{config.command(out)}`.",
+        "",
+        *_stage_lines(out),
+        "## Offline screen",
+        "",
+        f"{screen['fit_chunks']} chunks of seed(s) {screen['fit_seeds']} recorded under the reference, replayed under "
+        f"every family against `{screen['reference']}` (RMS in normalised action space); picks re-measured on "
+        f"{screen['test_chunks']} chunks of seed(s) {screen['test_seeds']}.",
+        "",
+        *([f"![offline error against NFE]({plot.name})", ""] if plot is not None else []),
+        *_shortlist_lines(out),
+        "## Closed loop, on the confirmation seeds",
+        "",
+        f"Every row ran the same episodes (scenes and noise). E* = `{d.comparator.label}`, the cheapest fixed Euler "
+        f"that reaches `{d.reference.label}`'s interval (>= {percent(d.reference.success_ci95[0])}%), found by the "
+        "search over Euler step counts; Δ, wins / losses and McNemar's exact p are against it.",
+        "",
+        evidence_table(d),
+        "",
+        "## Decision",
+        "",
+        f'Rule ({decision["branch"]}): see the README, "Which solver for my policy". {d.reason}.',
+        "",
+        f"`{d.chosen.solver}`",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _decision_of(out: Path) -> Decision:
+    """The decision, recomputed from the stored records (so the report is rebuilt from evidence, not copied)."""
+    config = config_of(read_request(out))
+    records, summaries, roles = evidence(out)
+    return decide(config.objective, summaries, records, config.reference, roles)
+
+
+def offline_plot(plt: Any, screen: dict[str, Any], shortlisted: list[str]) -> Any:
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    euler = screen["euler_fit"]
+    ax.plot([p["nfe"] for p in euler], [p["error_mean"] for p in euler], "k.-", label="fixed Euler")
+    for family, points in screen["families"].items():
+        ordered = sorted(points, key=lambda p: p["nfe"])
+        ax.plot([p["nfe"] for p in ordered], [p["error_mean"] for p in ordered], ".", alpha=0.6, label=family)
+    chosen = [p for points in screen["families"].values() for p in points if p["spec"] in shortlisted]
+    if chosen:
+        ax.plot(
+            [p["nfe"] for p in chosen],
+            [p["error_mean"] for p in chosen],
+            "o",
+            mfc="none",
+            ms=10,
+            color="red",
+            label="shortlisted",
+        )
+    ax.set(xscale="log", yscale="log", xlabel="NFE per chunk", ylabel="chunk RMS error (fit seeds)")
+    ax.legend(fontsize=7)
+    return fig
+
+
+def write_report(out: Path, dest: Path | None = None, *, overwrite: bool = True) -> Path:
+    """``dest`` (default ``OUT/report.md``) and its offline plot beside it, written together."""
+    from probeflow_eval._io import check_outputs
+
+    out = Path(out)
+    dest = Path(dest) if dest is not None else out / "report.md"
+    plot_path = dest.with_name(dest.stem + "_offline.png")
+    png = _plot_png(out)
+    outputs = [dest, *([plot_path] if png is not None else [])]
+    check_outputs(outputs, overwrite=overwrite)
+    text = markdown(out, plot_path if png is not None else None)
+    make_dir(dest.parent)
+    write_together({**({plot_path: png} if png is not None else {}), dest: text.encode()})
+    return dest
+
+
+def _plot_png(out: Path) -> bytes | None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    import io
+
+    screen = json.loads((out / "screen.json").read_text())
+    shortlist = (
+        json.loads((out / "shortlist.json").read_text()) if (out / "shortlist.json").is_file() else {"picks": []}
+    )
+    fig = offline_plot(plt, screen, [p["fit"]["spec"] for p in shortlist["picks"]])
+    try:
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=110)
+    finally:
+        plt.close(fig)
+    return buffer.getvalue()

@@ -649,6 +649,9 @@ def recommend_command(
     except (RunInterrupted, StageInterrupted) as stop:
         typer.echo(f"{stop}; resume with: {config.command(out, workers)}", err=True)
         raise typer.Exit(stop.exit_code) from None
+    except KeyboardInterrupt:  # between stages, or in one without its own handler: nothing half written
+        typer.echo(f"interrupted; resume with: {config.command(out, workers)}", err=True)
+        raise typer.Exit(130) from None
     except RunErrors as errors:
         typer.echo(
             f"error: {' '.join(str(errors).split())}; fix the cause and resume: {config.command(out, workers)}",

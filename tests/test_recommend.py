@@ -304,3 +304,12 @@ def test_the_command_prints_the_evidence_and_ends_with_the_spec(checkpoint, tmp_
     assert (tmp_path / "r.md").read_text().rstrip().endswith(f"`{lines[-1]}`")
     res = cli.invoke(app, [*args[:-2], "--confirm-seeds", "10", "--out", str(tmp_path / "other")])
     assert res.exit_code == 2 and "overlap" in res.output and not (tmp_path / "other").exists()
+
+
+def test_an_ms_budget_becomes_an_nfe_budget_through_the_timed_episode(checkpoint, tmp_path):
+    timing = {"encoder_ms": 1.0, "solver_ms_per_nfe": 0.5}
+    ms = Recommendation(tiny(checkpoint, nfe_budget=None, ms_budget=4.0), tmp_path, say=lambda _: None)
+    assert ms.nfe_budget(timing) == pytest.approx(6.0)  # (4 ms - 1 ms encoder) / 0.5 ms per NFE
+    assert Recommendation(tiny(checkpoint), tmp_path).nfe_budget(timing) == 4.0
+    assert Recommendation(tiny(checkpoint, nfe_budget=None), tmp_path).nfe_budget(timing) is None
+    assert "--ms-budget 4 --reference euler:n=50" in ms.config.command("out")

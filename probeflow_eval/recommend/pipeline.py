@@ -218,7 +218,9 @@ class Recommendation:
                 if interrupt.signum is not None:
                     raise StageInterrupted(interrupt.signum, "screen")
 
-            result = self._timed("screen", lambda: screening.screen(self.out / "record", fit, test, check))
+            result = self._timed(
+                "screen", lambda: screening.screen(self.out / "record", fit, test, check, self.progress)
+            )
         write_atomic(path, dumps(result, indent=2) + "\n")
         return result
 
@@ -276,9 +278,11 @@ class Recommendation:
 
     def budget_euler(self, timing: dict[str, float]) -> None:
         """With a budget: the fixed Euler with the most steps within it, unless the search ran it."""
+        from probeflow_eval.aggregate import euler_steps
+
         budget = self.nfe_budget(timing)
         n = int(budget) if budget is not None else 0
-        if n >= 1 and not (self.out / f"confirm/euler_n={n}").exists():
+        if 1 <= n < (euler_steps(self.config.reference) or 51):  # a rung the search ran is read back, not rerun
             self.closed_loop(f"confirm/euler_n={n}", [f"euler:n={n}"], self.config.confirm_seeds, "confirm: budget")
 
     def decide(self) -> Decision:

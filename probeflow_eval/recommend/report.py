@@ -82,6 +82,29 @@ def _stage_lines(out: Path) -> list[str]:
     return ["| stage | wall min |", "|---|---:|", *rows, f"| all | {total / 60:.1f} |", ""]
 
 
+def _at_target_lines(screen: dict[str, Any], euler_steps: int) -> list[str]:
+    """Each family's cheapest setting at E*'s offline error: what matching E* offline costs, family by family."""
+    from probeflow_eval.calibrate import pick
+    from probeflow_eval.recommend.screen import euler_error, measured
+
+    target = euler_error(screen, euler_steps)
+    if not euler_steps or math.isnan(target):
+        return []
+    lines = [
+        f"What each family needs to meet E* (Euler-{euler_steps})'s offline error, {target:.4g}, on the fit chunks:",
+        "",
+        "| family | cheapest setting meeting it | NFE | error |",
+        "|---|---|---:|---:|",
+        f"| euler | `euler:n={euler_steps}` | {euler_steps:.2f} | {target:.4g} |",
+    ]
+    for family, points in screen["families"].items():
+        m = pick(measured(points), "mean", target, None)
+        lines.append(
+            f"| {family} | `{m.spec}` | {m.nfe:.2f} | {m.error_mean:.4g} |" if m else f"| {family} | none | | |"
+        )
+    return lines + [""]
+
+
 def _shortlist_lines(out: Path) -> list[str]:
     path = out / "shortlist.json"
     if not path.is_file():
@@ -123,10 +146,10 @@ def markdown(out: Path, plot: Path | None) -> str:
         "## Offline screen",
         "",
         f"{screen['fit_chunks']} chunks of seed(s) {screen['fit_seeds']} recorded under the reference, replayed under "
-        f"every family against `{screen['reference']}` (RMS in normalised action space); picks re-measured on "
-        f"{screen['test_chunks']} chunks of seed(s) {screen['test_seeds']}.",
+        f"every family against `{screen['reference']}` (RMS in normalised action space); " + _held_out(screen),
         "",
         *([f"![offline error against NFE]({plot.name})", ""] if plot is not None else []),
+        *_at_target_lines(screen, _e_star_steps(out)),
         *_shortlist_lines(out),
         "## Closed loop, on the confirmation seeds",
         "",
@@ -140,9 +163,21 @@ def markdown(out: Path, plot: Path | None) -> str:
         "",
         f'Rule ({decision["branch"]}): see the README, "Which solver for my policy". {d.reason}.',
         "",
+        *([f"{config.label()}: rerun without --quick for the evidence.", ""] if config.quick else []),
         f"`{d.chosen.solver}`",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _e_star_steps(out: Path) -> int:
+    path = out / "shortlist.json"
+    return int(json.loads(path.read_text()).get("euler_steps") or 0) if path.is_file() else 0
+
+
+def _held_out(screen: dict[str, Any]) -> str:
+    if screen["test_seeds"] == screen["fit_seeds"]:
+        return "one calibration seed, so the held-out columns are the same chunks (give two to hold one out)."
+    return f"picks re-measured on {screen['test_chunks']} held-out chunks of seed(s) {screen['test_seeds']}."
 
 
 def _decision_of(out: Path) -> Decision:
@@ -152,8 +187,12 @@ def _decision_of(out: Path) -> Decision:
     return decide(config.objective, summaries, records, config.reference, roles)
 
 
-def offline_plot(plt: Any, screen: dict[str, Any], shortlisted: list[str]) -> Any:
+def offline_plot(plt: Any, screen: dict[str, Any], shortlisted: list[str], euler_steps: int = 0) -> Any:
     fig, ax = plt.subplots(figsize=(8, 4.5))
+    if euler_steps:
+        from probeflow_eval.recommend.screen import euler_error
+
+        ax.axhline(euler_error(screen, euler_steps), color="grey", ls=":", label=f"E* (Euler-{euler_steps})'s error")
     euler = screen["euler_fit"]
     ax.plot([p["nfe"] for p in euler], [p["error_mean"] for p in euler], "k.-", label="fixed Euler")
     for family, points in screen["families"].items():
@@ -205,7 +244,7 @@ def _plot_png(out: Path) -> bytes | None:
     shortlist = (
         json.loads((out / "shortlist.json").read_text()) if (out / "shortlist.json").is_file() else {"picks": []}
     )
-    fig = offline_plot(plt, screen, [p["fit"]["spec"] for p in shortlist["picks"]])
+    fig = offline_plot(plt, screen, [p["fit"]["spec"] for p in shortlist["picks"]], _e_star_steps(out))
     try:
         fig.tight_layout()
         buffer = io.BytesIO()

@@ -39,39 +39,49 @@ def family_label(family: str, base: str) -> str:
 
 
 def screen(
-    run: Path, fit_seeds: list[int], test_seeds: list[int], check: Callable[[], None] = lambda: None
+    run: Path,
+    fit_seeds: list[int],
+    test_seeds: list[int],
+    check: Callable[[], None] = lambda: None,
+    progress: bool = True,
 ) -> dict[str, Any]:
     """Every screened family's settings on the fit seeds (and Euler 1-50 on fit and test), as JSON.
 
     ``check`` is called between measurements (it raises to stop: Ctrl-C lands within one replay)."""
+    from probeflow_eval._progress import progress_bar
     from probeflow_eval.policies import set_single_thread
 
     set_single_thread()
     recorded = RecordedRun.open(run)
     fit = SeedChunks(recorded.replay(fit_seeds), DEFAULT_REFERENCE)
-    check()
     test = SeedChunks(recorded.replay(test_seeds), DEFAULT_REFERENCE) if test_seeds != fit_seeds else fit
     families: dict[str, list[dict[str, float | str]]] = {}
-    for family, base in SCREENED:
-        points = []
-        for spec in FAMILIES.get(family)(fit, base):
-            check()
-            points.append(dataclasses.asdict(fit.measure(spec)))
-        families[family_label(family, base)] = points
+    with progress_bar(progress) as bar:
+        handle = bar.add_task("screen: Euler 1-50", total=None, sr="")
+        euler = {"fit": fit.euler, "test": test.euler}  # the Euler errors first: probe_table fits on them
+        proposals = [(family, base, FAMILIES.get(family)(fit, base)) for family, base in SCREENED]
+        bar.update(handle, total=sum(len(specs) for *_, specs in proposals), completed=0)
+        for family, base, specs in proposals:
+            points = []
+            for spec in specs:
+                check()
+                points.append(dataclasses.asdict(fit.measure(spec)))
+                bar.update(handle, advance=1, description=f"screen: {family_label(family, base)}")
+            families[family_label(family, base)] = points
     return {
         "reference": DEFAULT_REFERENCE,
         "fit_seeds": fit_seeds,
         "test_seeds": test_seeds,
         "fit_chunks": len(fit.replay.chunks),
         "test_chunks": len(test.replay.chunks),
-        "euler_fit": [_euler_point(fit, n) for n in range(1, len(fit.euler) + 1)],
-        "euler_test": [_euler_point(test, n) for n in range(1, len(test.euler) + 1)],
+        "euler_fit": [_euler_point(euler["fit"], n) for n in range(1, len(euler["fit"]) + 1)],
+        "euler_test": [_euler_point(euler["test"], n) for n in range(1, len(euler["test"]) + 1)],
         "families": families,
     }
 
 
-def _euler_point(data: SeedChunks, n: int) -> dict[str, float | str]:
-    return dataclasses.asdict(Measured.of(f"euler:n={n}", float(n), data.euler[n - 1]))
+def _euler_point(errors: Any, n: int) -> dict[str, float | str]:
+    return dataclasses.asdict(Measured.of(f"euler:n={n}", float(n), errors[n - 1]))
 
 
 def measured(points: list[dict[str, Any]]) -> list[Measured]:

@@ -10,7 +10,7 @@ The statistic is the mean chunk error or its 95th percentile (``--statistic p95`
 chunks are). The pick is then measured on the held-out seeds next to fixed Euler picked by the same rule.
 Families: ``euler`` (n), ``probeflow`` (epsilon, on a ``--base`` spec), ``probe_table`` (a monotone S -> N
 table fitted per S band: each band's N is the fewest Euler steps that bring 95 % of its chunks within a
-tolerance, for a grid of tolerances), ``ab2`` (n) and ``dense_jump`` (n and t_jump).
+tolerance, for a grid of tolerances), ``ab2``, ``heun``, ``midpoint``, ``rk4`` (n) and ``dense_jump`` (n and t_jump).
 """
 
 from __future__ import annotations
@@ -102,6 +102,15 @@ def _probe_table(data: SeedChunks, base: str) -> list[str]:
 @FAMILIES.register("ab2")
 def _ab2(data: SeedChunks, base: str) -> list[str]:
     return [f"ab2:n={n}" for n in range(2, 21)]
+
+
+def _steps_of(name: str, steps: range) -> Family:
+    return lambda data, base: [f"{name}:n={n}" for n in steps]
+
+
+FAMILIES.register("heun")(_steps_of("heun", range(1, 11)))  # 2 NFE per step
+FAMILIES.register("midpoint")(_steps_of("midpoint", range(1, 11)))
+FAMILIES.register("rk4")(_steps_of("rk4", range(1, 6)))  # 4 NFE per step
 
 
 @FAMILIES.register("dense_jump")

@@ -545,7 +545,9 @@ def fidelity_command(
 @boundary
 def calibrate_command(
     run: Path = typer.Argument(..., help="a run directory made with `probeflow-eval run --record-chunks`"),
-    family: str = typer.Option(..., "--family", help="euler, probeflow, probe_table, ab2 or dense_jump"),
+    family: str = typer.Option(
+        ..., "--family", help="euler, probeflow, probe_table, ab2, dense_jump, heun, midpoint or rk4"
+    ),
     tolerance: float | None = typer.Option(
         None, "--tolerance", help="the error statistic to meet (chunk RMS, normalised)"
     ),

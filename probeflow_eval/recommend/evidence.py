@@ -23,7 +23,7 @@ REQUEST, STAGES, SCREEN, SHORTLIST, DECISION, REPORT = (
 def confirm_dirs(out: Path) -> list[Path]:
     """The confirmation stage's run directories: the reference first, the Euler rungs by n, the shortlist."""
     confirm = Path(out) / "confirm"
-    rungs = sorted(confirm.glob("euler_n=*"), key=lambda p: int(p.name.split("=")[1]))
+    rungs = sorted(confirm.glob("euler_*"), key=lambda p: int("".join(filter(str.isdigit, p.name)) or 0))
     return [d for d in [confirm / "reference", *rungs, confirm / "screened"] if (d / "manifest.json").is_file()]
 
 

@@ -5,7 +5,7 @@
 ``record/``           the reference on the calibration seeds, ``--record-chunks`` (a normal run directory)
 ``screen.json``       the offline screen of every family on those chunks (:mod:`~probeflow_eval.recommend.screen`)
 ``confirm/reference`` the reference on the confirmation seeds
-``confirm/euler_n=K`` the fixed Euler rungs the closed-loop search for E* tried (one run directory each)
+``confirm/euler_K`` the fixed Euler rungs the closed-loop search for E* tried (one run directory each)
 ``shortlist.json``    the settings the screen keeps at E*'s offline error (or within the budget)
 ``confirm/screened``  those settings on the confirmation seeds' episodes
 ``decision.json``     the decision (:func:`~probeflow_eval.recommend.decide.decide`), and ``report.md``
@@ -233,7 +233,7 @@ class Recommendation:
 
         def reaches_at(n: int) -> bool:
             rung = self.closed_loop(
-                f"confirm/euler_n={n}", [f"euler:n={n}"], self.config.confirm_seeds, "confirm: search"
+                f"confirm/euler_{n}", [f"euler:n={n}"], self.config.confirm_seeds, "confirm: search"
             )[0]
             ok = reaches(rung, reference)
             self.say(
@@ -283,7 +283,7 @@ class Recommendation:
         budget = self.nfe_budget(timing)
         n = int(budget) if budget is not None else 0
         if 1 <= n < (euler_steps(self.config.reference) or 51):  # a rung the search ran is read back, not rerun
-            self.closed_loop(f"confirm/euler_n={n}", [f"euler:n={n}"], self.config.confirm_seeds, "confirm: budget")
+            self.closed_loop(f"confirm/euler_{n}", [f"euler:n={n}"], self.config.confirm_seeds, "confirm: budget")
 
     def decide(self) -> Decision:
         records, summaries, roles = self.evidence()

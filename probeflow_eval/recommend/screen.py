@@ -2,7 +2,8 @@
 shortlist of settings worth a closed-loop run.
 
 The screen measures each family's candidate settings (``probeflow_eval.calibrate.FAMILIES``: the ProbeFlow
-epsilon grid on ``n_max`` 10 and 20, ``probe_table`` fits, AB2 n, Dense-Jump n and t_jump) on the fit seed's
+epsilon grid on ``n_max`` 10 and 20, ``probe_table`` fits, AB2 n, Dense-Jump n and t_jump, Heun, midpoint and
+RK4 n) on the fit seed's
 chunks, against ``euler:n=200``, with Euler 1-50 beside them. No simulator runs: the screen is minutes.
 
 The shortlist is made once the closed loop has found E*, the cheapest fixed Euler that reaches the reference
@@ -31,7 +32,12 @@ SCREENED = (
     ("probe_table", ""),
     ("ab2", ""),
     ("dense_jump", ""),
+    ("heun", ""),
+    ("midpoint", ""),
+    ("rk4", ""),
 )
+#: Not screened: ``rk45`` (its step control spends 80-110 NFE per chunk on the bundled policies, never a cheap
+#: answer) and ``schedule`` (a free time grid: no one setting to tune; ``dense_jump`` is its tuned form).
 
 
 def family_label(family: str, base: str) -> str:

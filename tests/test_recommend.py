@@ -218,7 +218,7 @@ def test_another_request_in_the_same_directory_is_refused(checkpoint, tmp_path):
 
 
 # ------------------------------------------------------------------ a real run, interrupted in every stage
-STAGES = ["timing", "record", "screen", "confirm/reference", "confirm/euler_n=1", "confirm/screened"]
+STAGES = ["timing", "record", "screen", "confirm/reference", "confirm/euler_1", "confirm/screened"]
 
 
 def interrupt_in(stage: str, monkeypatch) -> None:

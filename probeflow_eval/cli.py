@@ -286,7 +286,10 @@ def report_markdown_command(
 
         if fidelity is not None or title is not None:
             raise ValueError("a recommend directory's report takes no --fidelity or --title (it has its own)")
-        typer.echo(f"wrote {write_report(runs[0], out, overwrite=overwrite)}")
+        from probeflow_eval._command import command_line
+
+        line = command_line("report markdown", [("--out", out)], [runs[0]])
+        typer.echo(f"wrote {write_report(runs[0], out, overwrite=overwrite, command=line)}")
         return
 
     given = {"title": title} if title is not None else {}  # the default lives in write_markdown

@@ -495,10 +495,16 @@ def _probe_dt_plot(plt: Any, sweep: list[tuple[float, SolverSummary]]) -> Any:
 
 
 def _png(figure: _Figure) -> bytes:
-    """The figure drawn as PNG bytes, in memory: files are written by ``_io`` alone, never by savefig."""
     import matplotlib.pyplot as plt
 
-    fig = figure.draw(plt)
+    return png_bytes(figure.draw(plt))
+
+
+def png_bytes(fig: Any) -> bytes:
+    """A matplotlib figure as PNG bytes, in memory (then closed): files are written by ``_io`` alone, never by
+    savefig."""
+    import matplotlib.pyplot as plt
+
     try:
         fig.tight_layout()
         buffer = io.BytesIO()

@@ -111,7 +111,7 @@ def test_fidelity_and_calibrate_commands(recorded, tmp_path):
 @pytest.mark.parametrize(
     "args,message",
     [
-        (["--family", "heun", "--tolerance", "0.1"], "unknown calibration family 'heun'"),
+        (["--family", "rk45", "--tolerance", "0.1"], "unknown calibration family 'rk45'"),
         (["--family", "euler"], "give exactly one of --tolerance E and --nfe-budget B"),
         (["--family", "euler", "--tolerance", "1e-12"], "no euler setting meets mean error <= 1e-12"),
         (["--family", "euler", "--tolerance", "0.1", "--fit-seeds", "0", "--test-seeds", "0"], "overlap"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 
 import pytest
@@ -313,3 +314,25 @@ def test_an_ms_budget_becomes_an_nfe_budget_through_the_timed_episode(checkpoint
     assert Recommendation(tiny(checkpoint), tmp_path).nfe_budget(timing) == 4.0
     assert Recommendation(tiny(checkpoint, nfe_budget=None), tmp_path).nfe_budget(timing) is None
     assert "--ms-budget 4 --reference euler:n=50" in ms.config.command("out")
+
+
+def _committed_recommendations():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    for md in sorted((root / "reports" / "recommend").glob("*.md")):
+        found = re.search(r"this file with `probeflow-eval report markdown (\S+) --out", md.read_text())
+        if found:
+            yield pytest.param(md, root / found.group(1), id=md.name)
+
+
+@pytest.mark.parametrize("report,run", list(_committed_recommendations()))
+def test_committed_recommendations_rebuild_to_the_same_evidence_and_spec(report, run, tmp_path):
+    """Each committed recommendation, rebuilt from its output directory: the same tables and the same last line
+    (the decision is recomputed from the stored records, not copied)."""
+    from probeflow_eval.recommend.report import write_report
+
+    rebuilt = write_report(run, tmp_path / "r.md", overwrite=False)
+    rows = lambda p: [line for line in p.read_text().splitlines() if line.startswith("|")]
+    assert rows(rebuilt) == rows(report)
+    assert rebuilt.read_text().rstrip().splitlines()[-1] == report.read_text().rstrip().splitlines()[-1]

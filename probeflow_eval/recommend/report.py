@@ -77,7 +77,9 @@ def _stage_lines(out: Path) -> list[str]:
     times = json.loads(path.read_text()) if path.is_file() else {}
     if not times:
         return []
-    rows = [f"| {name} | {seconds / 60:.1f} |" for name, seconds in times.items()]
+    order = ["timing", "record", "screen", "confirm: reference", "confirm: search", "confirm: shortlist"]
+    ranked = sorted(times.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order))
+    rows = [f"| {name} | {seconds / 60:.1f} |" for name, seconds in ranked]
     total = sum(times.values())
     return ["| stage | wall min |", "|---|---:|", *rows, f"| all | {total / 60:.1f} |", ""]
 
@@ -125,22 +127,22 @@ def _shortlist_lines(out: Path) -> list[str]:
     return lines + [""]
 
 
-def markdown(out: Path, plot: Path | None) -> str:
+def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
     request = read_request(out)["config"]
     decision = json.loads((out / "decision.json").read_text())
     screen = json.loads((out / "screen.json").read_text())
     config = config_of(read_request(out))
-    title = "QUICK smoke answer: " if request["quick"] else ""
+    title = "QUICK smoke answer: which" if request["quick"] else "Which"
     d = _decision_of(out)
     lines = [
-        f"# {title}which solver for `{request['policy']}` on `{request['suite']}`",
+        f"# {title} solver for `{request['policy']}` on `{request['suite']}`",
         "",
         f"Objective: {d.objective.describe()}; reference `{request['reference']}`; {len(request['tasks'])} task(s), "
         f"{request['episodes']} episode(s) per task per seed, under protocol `{request['protocol']}`. Calibration "
         f"seeds {request['calibration_seeds']} (chunks for the offline screen), confirmation seeds "
         f"{request['confirm_seeds']} (the closed loop; never the calibration seeds).",
         "",
-        f"Made with `{config.command(out)}`.",
+        f"Made with `{config.command(out)}`" + (f"; this file with `{command}`." if command else "."),
         "",
         *_stage_lines(out),
         "## Offline screen",
@@ -214,8 +216,9 @@ def offline_plot(plt: Any, screen: dict[str, Any], shortlisted: list[str], euler
     return fig
 
 
-def write_report(out: Path, dest: Path | None = None, *, overwrite: bool = True) -> Path:
-    """``dest`` (default ``OUT/report.md``) and its offline plot beside it, written together."""
+def write_report(out: Path, dest: Path | None = None, *, overwrite: bool = True, command: str | None = None) -> Path:
+    """``dest`` (default ``OUT/report.md``) and its offline plot beside it, written together; ``command``: the
+    line that wrote it, said in it."""
     from probeflow_eval._io import check_outputs
 
     out = Path(out)
@@ -224,7 +227,7 @@ def write_report(out: Path, dest: Path | None = None, *, overwrite: bool = True)
     png = _plot_png(out)
     outputs = [dest, *([plot_path] if png is not None else [])]
     check_outputs(outputs, overwrite=overwrite)
-    text = markdown(out, plot_path if png is not None else None)
+    text = markdown(out, plot_path if png is not None else None, command)
     make_dir(dest.parent)
     write_together({**({plot_path: png} if png is not None else {}), dest: text.encode()})
     return dest
@@ -238,17 +241,10 @@ def _plot_png(out: Path) -> bytes | None:
         import matplotlib.pyplot as plt
     except ImportError:
         return None
-    import io
+    from probeflow_eval.report import png_bytes
 
     screen = json.loads((out / "screen.json").read_text())
     shortlist = (
         json.loads((out / "shortlist.json").read_text()) if (out / "shortlist.json").is_file() else {"picks": []}
     )
-    fig = offline_plot(plt, screen, [p["fit"]["spec"] for p in shortlist["picks"]], _e_star_steps(out))
-    try:
-        fig.tight_layout()
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=110)
-    finally:
-        plt.close(fig)
-    return buffer.getvalue()
+    return png_bytes(offline_plot(plt, screen, [p["fit"]["spec"] for p in shortlist["picks"]], _e_star_steps(out)))

@@ -336,3 +336,16 @@ def test_committed_recommendations_rebuild_to_the_same_evidence_and_spec(report,
     rows = lambda p: [line for line in p.read_text().splitlines() if line.startswith("|")]
     assert rows(rebuilt) == rows(report)
     assert rebuilt.read_text().rstrip().splitlines()[-1] == report.read_text().rstrip().splitlines()[-1]
+
+
+def test_a_tie_in_cost_goes_to_fixed_euler_unless_the_other_is_significantly_better():
+    noisy = [
+        REFERENCE,
+        ("euler:n=2", outcomes(N, set(range(12))), 2.0),  # 88 %
+        ("ab2:n=2", outcomes(N, set(range(2, 12))), 2.0),  # 90 %: 2 more episodes, p = 0.5
+    ]
+    d = decide(Objective("match"), *evidence(*noisy), "euler:n=50")
+    assert d.spec == "euler:n=2" and "a fixed Euler" in d.reason
+    clear = [*noisy[:2], ("ab2:n=2", outcomes(N, {0}), 2.0)]  # 99 %: 11 more episodes, none fewer
+    d = decide(Objective("match"), *evidence(*clear), "euler:n=50")
+    assert d.spec == "ab2:n=2" and "a fixed ab2 schedule" in d.reason

@@ -181,8 +181,7 @@ def decide(
     if branch == "over_budget":
         chosen = min(summaries, key=lambda s: (objective.cost(s), -s.success_mean))
     else:
-        # ties in cost and success go to fixed Euler, the simpler schedule to deploy
-        chosen = min(eligible, key=lambda s: (objective.cost(s), -s.success_mean, euler_steps(s.solver) is None))
+        chosen = cheapest(objective, eligible, versus)
     roles = roles or {}
     rows = [
         Row(
@@ -195,9 +194,40 @@ def decide(
         )
         for s in summaries
     ]
-    return Decision(
-        objective, reference, best_euler, chosen, branch, rows, _reason(objective, branch, chosen, eligible, reference)
-    )
+    reason = _reason(objective, branch, chosen, eligible, reference)
+    tied = [s.label for s in eligible if s is not chosen and abs(objective.cost(s) - objective.cost(chosen)) < 1e-9]
+    if tied and branch != "over_budget":
+        if euler_steps(chosen.solver) is not None:
+            reason += f"; {', '.join(tied)} cost the same, and none solved significantly more of the same episodes"
+        else:
+            reason += f"; the most successful of those tied at that cost ({', '.join(tied)})"
+    return Decision(objective, reference, best_euler, chosen, branch, rows, reason)
+
+
+def significantly_above(p: Paired | None, alpha: float = ALPHA) -> bool:
+    return p is not None and p.episodes > 0 and p.difference > 0 and p.p_value < alpha
+
+
+def cheapest(objective: Objective, eligible: list[SolverSummary], versus: Versus) -> SolverSummary:
+    """The eligible candidate of least cost. Among those tied at it, the fixed Euler (the simplest schedule to
+    deploy), unless another solved significantly more of the same episodes: a higher success that McNemar cannot
+    tell from chance does not displace it (it would not hold on other seeds)."""
+    least = min(objective.cost(s) for s in eligible)
+    tied = [s for s in eligible if objective.cost(s) <= least + 1e-9]
+    eulers = sorted((s for s in tied if euler_steps(s.solver) is not None), key=lambda s: euler_steps(s.solver))
+    if not eulers:
+        return max(tied, key=lambda s: s.success_mean)
+    better = [s for s in tied if significantly_above(versus(s, eulers[0]))]
+    return max(better, key=lambda s: s.success_mean) if better else eulers[0]
+
+
+def _kind(spec: str) -> str:
+    from probeflow_eval.aggregate import solver_family
+
+    family = solver_family(spec)
+    if family == "euler":
+        return "a fixed Euler"
+    return "an adaptive schedule" if family in ("probeflow", "probe_table") else f"a fixed {family} schedule"
 
 
 def _reason(
@@ -209,7 +239,7 @@ def _reason(
             f"no candidate fits the budget of {objective.budget:g} {objective.cost_name}; {chosen.label} is the "
             f"cheapest measured ({cost}, {100 * chosen.success_mean:.1f}% success): raise the budget"
         )
-    kind = "a fixed Euler" if euler_steps(chosen.solver) is not None else "an adaptive schedule"
+    kind = _kind(chosen.solver)
     others = len(eligible) - 1
     reach = "reaches" if reaches(chosen, reference) else "does not reach"
     return (

@@ -105,7 +105,7 @@ class Recommendation:
         run_config = self.config.run_config(solvers, seeds, **overrides)
         out = self.out / name
         if not work_remains(run_config, out):
-            manifest, records = read_run(out)
+            records = read_run(out)[1]
             return summarize(records, order=run_config.specs)
         episodes = len(run_config.tasks) * len(seeds) * run_config.episodes * len(solvers)
         self.say(

@@ -129,7 +129,6 @@ def _shortlist_lines(out: Path) -> list[str]:
 
 def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
     request = read_request(out)["config"]
-    decision = json.loads((out / "decision.json").read_text())
     screen = json.loads((out / "screen.json").read_text())
     config = config_of(read_request(out))
     title = "QUICK smoke answer: which" if request["quick"] else "Which"
@@ -163,7 +162,7 @@ def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
         "",
         "## Decision",
         "",
-        f'Rule ({decision["branch"]}): see the README, "Which solver for my policy". {d.reason}.',
+        f'Rule ({d.branch}): see the README, "Which solver for my policy". {d.reason}.',
         "",
         *([f"{config.label()}: rerun without --quick for the evidence.", ""] if config.quick else []),
         f"`{d.chosen.solver}`",

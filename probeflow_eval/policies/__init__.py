@@ -59,15 +59,6 @@ from probeflow_eval.policies.checkpoint import (
     read_policy_config,
     save_policy,
 )
-from probeflow_eval.policies.sources import (
-    POLICY_SOURCES,
-    PolicyInfo,
-    PolicySource,
-    check_pin,
-    describe_policy,
-    load_policy,
-    pin_policy,
-)
 from probeflow_eval.policies.flow_policy import ChunkStats, FlowPolicy
 from probeflow_eval.policies.models import (
     ARCHITECTURES,
@@ -85,6 +76,15 @@ from probeflow_eval.policies.models import (
     register_architecture,
 )
 from probeflow_eval.policies.normalizer import Normalizer
+from probeflow_eval.policies.sources import (
+    POLICY_SOURCES,
+    PolicyInfo,
+    PolicySource,
+    check_pin,
+    describe_policy,
+    load_policy,
+    pin_policy,
+)
 from probeflow_eval.policies.train import TrainConfig, train_policy
 
 __all__ = [

@@ -27,10 +27,22 @@ FEATURES = {
     "robosuite": (8, 7, ("observation.images.image", "observation.images.image2")),
     "metaworld": (4, 4, ("observation.image",)),
 }
-WORDS = ("pick up the alphabet soup cream cheese and place it in basket put bowl on plate black between ramekin "
-         "open drawer reach push pick-place wall task state action : ; , . 0 1 2 3 4 5 6 7 8 9").split()
-SPECIAL = ("<pad>", "<unk>", "<bos>", "<eos>", "<fake_token_around_image>", "<image>", "<global-img>",
-           "<end_of_utterance>", "<|endoftext|>", "<|startoftext|>")
+WORDS = (
+    "pick up the alphabet soup cream cheese and place it in basket put bowl on plate black between ramekin "
+    "open drawer reach push pick-place wall task state action : ; , . 0 1 2 3 4 5 6 7 8 9"
+).split()
+SPECIAL = (
+    "<pad>",
+    "<unk>",
+    "<bos>",
+    "<eos>",
+    "<fake_token_around_image>",
+    "<image>",
+    "<global-img>",
+    "<end_of_utterance>",
+    "<|endoftext|>",
+    "<|startoftext|>",
+)
 
 #: (width, depth, mlp_dim, num_heads, num_kv_heads, head_dim) of the Gemma variants only tests and benchmarks know
 GEMMA_VARIANTS = {
@@ -53,38 +65,87 @@ def word_tokenizer(out: Path, *, model_max_length: int = 512) -> None:
     tok = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.Whitespace()
     fast = PreTrainedTokenizerFast(
-        tokenizer_object=tok, pad_token="<pad>", unk_token="<unk>", bos_token="<bos>", eos_token="<eos>",
+        tokenizer_object=tok,
+        pad_token="<pad>",
+        unk_token="<unk>",
+        bos_token="<bos>",
+        eos_token="<eos>",
         model_max_length=model_max_length,
-        extra_special_tokens={"fake_image_token": "<fake_token_around_image>", "image_token": "<image>",
-                              "global_image_token": "<global-img>", "end_of_utterance_token": "<end_of_utterance>"})
+        extra_special_tokens={
+            "fake_image_token": "<fake_token_around_image>",
+            "image_token": "<image>",
+            "global_image_token": "<global-img>",
+            "end_of_utterance_token": "<end_of_utterance>",
+        },
+    )
     fast.save_pretrained(out)
 
 
 def smolvlm_folder(out: Path, size: str) -> Path:
     """A SmolVLM2 config + processor: ``tiny`` or ``real`` (SmolVLM2-500M-Video-Instruct's published sizes)."""
-    from transformers import (PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor,
-                              SmolVLMVideoProcessor)
+    from transformers import (
+        PreTrainedTokenizerFast,
+        SmolVLMConfig,
+        SmolVLMImageProcessor,
+        SmolVLMProcessor,
+        SmolVLMVideoProcessor,
+    )
 
     if size == "tiny":
-        text = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=4, num_attention_heads=4,
-                    num_key_value_heads=2, head_dim=8, vocab_size=64)
-        vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=4,
-                      image_size=64, patch_size=16)
+        text = dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=8,
+            vocab_size=64,
+        )
+        vision = dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            image_size=64,
+            patch_size=16,
+        )
         scale = 2
     else:
-        text = dict(hidden_size=960, intermediate_size=2560, num_hidden_layers=32, num_attention_heads=15,
-                    num_key_value_heads=5, head_dim=64, vocab_size=49280, rope_theta=100000.0)
-        vision = dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
-                      image_size=512, patch_size=16)
+        text = dict(
+            hidden_size=960,
+            intermediate_size=2560,
+            num_hidden_layers=32,
+            num_attention_heads=15,
+            num_key_value_heads=5,
+            head_dim=64,
+            vocab_size=49280,
+            rope_theta=100000.0,
+        )
+        vision = dict(
+            hidden_size=768,
+            intermediate_size=3072,
+            num_hidden_layers=12,
+            num_attention_heads=12,
+            image_size=512,
+            patch_size=16,
+        )
         scale = 4
     out.mkdir(parents=True, exist_ok=True)
     word_tokenizer(out)
-    config = SmolVLMConfig(text_config=dict(model_type="llama", max_position_embeddings=8192, **text),
-                           vision_config=vision, scale_factor=scale, image_token_id=SPECIAL.index("<image>"))
+    config = SmolVLMConfig(
+        text_config=dict(model_type="llama", max_position_embeddings=8192, **text),
+        vision_config=vision,
+        scale_factor=scale,
+        image_token_id=SPECIAL.index("<image>"),
+    )
     config.save_pretrained(out)
     seq = (vision["image_size"] // vision["patch_size"]) ** 2 // scale**2
-    SmolVLMProcessor(image_processor=SmolVLMImageProcessor(), tokenizer=PreTrainedTokenizerFast.from_pretrained(out),
-                     video_processor=SmolVLMVideoProcessor(), image_seq_len=seq).save_pretrained(out)
+    SmolVLMProcessor(
+        image_processor=SmolVLMImageProcessor(),
+        tokenizer=PreTrainedTokenizerFast.from_pretrained(out),
+        video_processor=SmolVLMVideoProcessor(),
+        image_seq_len=seq,
+    ).save_pretrained(out)
     return out
 
 
@@ -94,16 +155,34 @@ def clip_folder(out: Path, size: str) -> Path:
 
     if size == "tiny":
         text = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, vocab_size=64)
-        vision = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                      image_size=32, patch_size=16)
+        vision = dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=16,
+        )
     else:
-        text = dict(hidden_size=512, intermediate_size=2048, num_hidden_layers=12, num_attention_heads=8, vocab_size=49408)
-        vision = dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
-                      image_size=224, patch_size=16)
+        text = dict(
+            hidden_size=512, intermediate_size=2048, num_hidden_layers=12, num_attention_heads=8, vocab_size=49408
+        )
+        vision = dict(
+            hidden_size=768,
+            intermediate_size=3072,
+            num_hidden_layers=12,
+            num_attention_heads=12,
+            image_size=224,
+            patch_size=16,
+        )
     out.mkdir(parents=True, exist_ok=True)
     word_tokenizer(out, model_max_length=77)
-    text.update(max_position_embeddings=77, bos_token_id=SPECIAL.index("<bos>"), eos_token_id=SPECIAL.index("<eos>"),
-                pad_token_id=0)
+    text.update(
+        max_position_embeddings=77,
+        bos_token_id=SPECIAL.index("<bos>"),
+        eos_token_id=SPECIAL.index("<eos>"),
+        pad_token_id=0,
+    )
     CLIPModel(CLIPConfig(text_config=text, vision_config=vision, projection_dim=32)).save_pretrained(out)
     return out
 
@@ -133,7 +212,12 @@ def gemma_sizes(size: str = "tiny") -> Iterator[None]:
             if name is not None:
                 hidden, layers, mlp, heads = SIGLIP[name]
                 v = config.vision_config
-                v.hidden_size, v.num_hidden_layers, v.intermediate_size, v.num_attention_heads = hidden, layers, mlp, heads
+                v.hidden_size, v.num_hidden_layers, v.intermediate_size, v.num_attention_heads = (
+                    hidden,
+                    layers,
+                    mlp,
+                    heads,
+                )
                 v.projection_dim = width
                 if name == "tiny_vlm":
                     v.image_size, v.patch_size = 32, 16
@@ -153,8 +237,14 @@ def _stats(state_dim: int, action_dim: int, seed: int) -> dict[str, dict[str, to
     out = {}
     for key, n in (("observation.state", state_dim), ("action", action_dim)):
         mean, std = 0.1 * torch.randn(n, generator=g), 0.5 + torch.rand(n, generator=g)
-        out[key] = {"mean": mean, "std": std, "min": mean - 2 * std, "max": mean + 2 * std,
-                    "q01": mean - 2 * std, "q99": mean + 2 * std}
+        out[key] = {
+            "mean": mean,
+            "std": std,
+            "min": mean - 2 * std,
+            "max": mean + 2 * std,
+            "q01": mean - 2 * std,
+            "q99": mean + 2 * std,
+        }
     return out
 
 
@@ -165,12 +255,19 @@ def policy_config(kind: str, backbone: Path, *, family: str = "robosuite", size:
 
     state_dim, action_dim, cameras = FEATURES[family]
     tiny = size == "tiny"
-    image = {"smolvla": 64 if tiny else 256, "pi0": 32 if tiny else 224, "pi05": 32 if tiny else 224,
-             "multi_task_dit": 32 if tiny else 256}[kind]
+    image = {
+        "smolvla": 64 if tiny else 256,
+        "pi0": 32 if tiny else 224,
+        "pi05": 32 if tiny else 224,
+        "multi_task_dit": 32 if tiny else 256,
+    }[kind]
     inputs = {key: PolicyFeature(FeatureType.VISUAL, (3, image, image)) for key in cameras}
     inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (state_dim,))
-    common: dict[str, Any] = dict(input_features=inputs, device="cpu",
-                                  output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))})
+    common: dict[str, Any] = dict(
+        input_features=inputs,
+        device="cpu",
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))},
+    )
     if kind == "smolvla":
         common.update(vlm_model_name=str(backbone), load_vlm_weights=False)
         if tiny:
@@ -178,14 +275,33 @@ def policy_config(kind: str, backbone: Path, *, family: str = "robosuite", size:
     elif kind in ("pi0", "pi05"):
         common.update(text_tokenizer_name=str(backbone))
         if tiny:
-            common.update(image_resolution=(32, 32), chunk_size=8, n_action_steps=8, max_action_dim=16,
-                          max_state_dim=16, tokenizer_max_length=24)
+            common.update(
+                image_resolution=(32, 32),
+                chunk_size=8,
+                n_action_steps=8,
+                max_action_dim=16,
+                max_state_dim=16,
+                tokenizer_max_length=24,
+            )
     elif kind == "multi_task_dit":
-        common.update(objective="flow_matching", vision_encoder_name=str(backbone), text_encoder_name=str(backbone),
-                      num_integration_steps=10)
+        common.update(
+            objective="flow_matching",
+            vision_encoder_name=str(backbone),
+            text_encoder_name=str(backbone),
+            num_integration_steps=10,
+        )
         if tiny:
-            common.update(hidden_dim=32, num_layers=2, num_heads=2, timestep_embed_dim=16, horizon=8, n_action_steps=6,
-                          n_obs_steps=2, image_crop_shape=(32, 32), dropout=0.0)
+            common.update(
+                hidden_dim=32,
+                num_layers=2,
+                num_heads=2,
+                timestep_embed_dim=16,
+                horizon=8,
+                n_action_steps=6,
+                n_obs_steps=2,
+                image_crop_shape=(32, 32),
+                dropout=0.0,
+            )
         else:
             common.update(image_crop_shape=(224, 224))
     else:
@@ -194,8 +310,9 @@ def policy_config(kind: str, backbone: Path, *, family: str = "robosuite", size:
     return make_policy_config(kind, **common)
 
 
-def build_checkpoint(kind: str, out: str | Path, *, family: str = "robosuite", size: str = "tiny", seed: int = 0,
-                     **overrides: Any) -> Path:
+def build_checkpoint(
+    kind: str, out: str | Path, *, family: str = "robosuite", size: str = "tiny", seed: int = 0, **overrides: Any
+) -> Path:
     """A random-weight LeRobot checkpoint folder of ``kind`` at ``out`` (its backbone config in ``out/backbone``).
 
     pi0/pi05 must be built (and loaded) inside :func:`gemma_sizes` of the same ``size``.
@@ -240,8 +357,10 @@ def main(argv: list[str] | None = None) -> None:
 
     args = sys.argv[1:] if argv is None else argv
     if not 2 <= len(args) <= 4 or args[0] in ("pi0", "pi05"):
-        raise SystemExit("usage: python -m probeflow_eval.policies._lerobot_build {smolvla,multi_task_dit} OUT "
-                         "[robosuite|metaworld [tiny|real]]  (pi0/pi05 load only inside gemma_sizes())")
+        raise SystemExit(
+            "usage: python -m probeflow_eval.policies._lerobot_build {smolvla,multi_task_dit} OUT "
+            "[robosuite|metaworld [tiny|real]]  (pi0/pi05 load only inside gemma_sizes())"
+        )
     kind, out, family, size = (*args, "robosuite", "tiny")[:4]
     print(build_checkpoint(kind, out, family=family, size=size))
 

@@ -42,19 +42,25 @@ class SmolVLAHook:
         batch = p._prepare_batch(batch)
         images, img_masks = p.prepare_images(batch)
         state = p.prepare_state(batch)
-        embs, pad_masks, att_masks = m.embed_prefix(images, img_masks, batch[OBS_LANGUAGE_TOKENS],
-                                                    batch[OBS_LANGUAGE_ATTENTION_MASK], state=state)
+        embs, pad_masks, att_masks = m.embed_prefix(
+            images, img_masks, batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK], state=state
+        )
         _, cache = m.vlm_with_expert.forward(
-            attention_mask=make_att_2d_masks(pad_masks, att_masks), position_ids=torch.cumsum(pad_masks, dim=1) - 1,
-            past_key_values=None, inputs_embeds=[embs, None], use_cache=m.config.use_cache)
+            attention_mask=make_att_2d_masks(pad_masks, att_masks),
+            position_ids=torch.cumsum(pad_masks, dim=1) - 1,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=m.config.use_cache,
+        )
         return {"pad_masks": pad_masks, "kv": _kv_pairs(cache)}
 
     def velocity(self, x: torch.Tensor, t: torch.Tensor, cond: dict[str, Any]) -> torch.Tensor:
         from transformers import DynamicCache
 
         cache = DynamicCache(cond["kv"]) if cond["kv"] is not None else None  # copies: the step mutates it
-        v = self.model.denoise_step(prefix_pad_masks=cond["pad_masks"], past_key_values=cache, x_t=x,
-                                    timestep=(1.0 - t).to(torch.float32))
+        v = self.model.denoise_step(
+            prefix_pad_masks=cond["pad_masks"], past_key_values=cache, x_t=x, timestep=(1.0 - t).to(torch.float32)
+        )
         return -v
 
     def decode(self, x1: torch.Tensor) -> torch.Tensor:
@@ -93,8 +99,12 @@ class PI0Hook:
         att_4d = self._masks_4d(make_att_2d_masks(pad_masks, att_masks), embs)
         m.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # as LeRobot
         _, cache = m.paligemma_with_expert.forward(
-            attention_mask=att_4d, position_ids=torch.cumsum(pad_masks, dim=1) - 1, past_key_values=None,
-            inputs_embeds=[embs, None], use_cache=True)
+            attention_mask=att_4d,
+            position_ids=torch.cumsum(pad_masks, dim=1) - 1,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=True,
+        )
         cond = {"pad_masks": pad_masks, "kv": _kv_pairs(cache)}
         if "state" in extra:
             cond["state"] = extra["state"]
@@ -105,8 +115,13 @@ class PI0Hook:
         # triples), so the stored tensors are handed over without another copy.
         cache = tuple((k, v, None) for k, v in cond["kv"])
         kwargs = {"state": cond["state"]} if "state" in cond else {}
-        v = self.model.denoise_step(prefix_pad_masks=cond["pad_masks"], past_key_values=cache, x_t=x,
-                                    timestep=(1.0 - t).to(torch.float32), **kwargs)
+        v = self.model.denoise_step(
+            prefix_pad_masks=cond["pad_masks"],
+            past_key_values=cache,
+            x_t=x,
+            timestep=(1.0 - t).to(torch.float32),
+            **kwargs,
+        )
         return -v
 
     def decode(self, x1: torch.Tensor) -> torch.Tensor:
@@ -151,8 +166,10 @@ class MultiTaskDiTHook:
             if key in batch and batch[key].ndim == (2 if key == OBS_STATE else 4):
                 batch[key] = batch[key][:, None]
         if batch[OBS_STATE].shape[1] != self.n_obs_steps:
-            raise ValueError(f"multi_task_dit conditions on the last {self.n_obs_steps} observations; got "
-                             f"{batch[OBS_STATE].shape[1]} (FlowPolicy stacks them when model.n_obs_steps > 1)")
+            raise ValueError(
+                f"multi_task_dit conditions on the last {self.n_obs_steps} observations; got "
+                f"{batch[OBS_STATE].shape[1]} (FlowPolicy stacks them when model.n_obs_steps > 1)"
+            )
         if p.config.image_features:
             batch[OBS_IMAGES] = torch.stack([batch[k] for k in p.config.image_features], dim=-4)
         return p.observation_encoder.encode(batch)

@@ -64,7 +64,11 @@ class PolicyConfig:
             got = data.get("format") if isinstance(data, dict) else type(data).__name__
             raise ValueError(f"expected a config.json of format {FORMAT!r}, got {got!r}")
         model = ModelConfig.from_dict(data["model"])
-        for key, value in (("state_dim", model.encoder.state_dim), ("action_dim", model.head.action_dim), ("horizon", model.head.horizon)):
+        for key, value in (
+            ("state_dim", model.encoder.state_dim),
+            ("action_dim", model.head.action_dim),
+            ("horizon", model.head.horizon),
+        ):
             if data.get(key) != value:
                 raise ValueError(f"config.json says {key}={data.get(key)!r} but its model config has {value}")
         return cls(
@@ -82,8 +86,15 @@ class PolicyConfig:
 WEIGHT_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
 
-def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: PolicyConfig, path: str | Path,
-                weights_dtype: str = "float32", *, card: str | None = None) -> Path:
+def save_policy(
+    model: ReferenceFlowModel,
+    normalizer: Normalizer,
+    config: PolicyConfig,
+    path: str | Path,
+    weights_dtype: str = "float32",
+    *,
+    card: str | None = None,
+) -> Path:
     """Write ``model.safetensors`` and ``config.json`` (and ``card`` as MODEL_CARD.md) into the directory ``path``
     (created if needed), together: a failure (a full disk) leaves whatever was there as it was, and no temporary
     file. Links are refused (:mod:`probeflow_eval._io`).
@@ -120,8 +131,14 @@ def save_policy(model: ReferenceFlowModel, normalizer: Normalizer, config: Polic
     return path
 
 
-def check_checkpoint_out(out: str | Path, *, overwrite: bool = False, source: Path | None = None,
-                         source_flag: str = "--policy", flag: str = "--out") -> None:
+def check_checkpoint_out(
+    out: str | Path,
+    *,
+    overwrite: bool = False,
+    source: Path | None = None,
+    source_flag: str = "--policy",
+    flag: str = "--out",
+) -> None:
     """Refuse, before any work, a checkpoint directory that cannot take a checkpoint: a link (or one of its
     files a link), a file, a place that cannot be written, one already holding a checkpoint (without
     ``overwrite``), or the command's own ``source`` (even with ``overwrite``: it is read while written)."""
@@ -129,8 +146,9 @@ def check_checkpoint_out(out: str | Path, *, overwrite: bool = False, source: Pa
     if source is not None and _same_dir(out, source):
         raise OutputError(f"{flag} {out} is the source {source_flag} {source}; write to another directory")
     if out.is_dir() and (out / CONFIG).exists() and not overwrite:
-        raise OutputError(f"{out} already holds a checkpoint ({CONFIG}); pass --overwrite to replace it, "
-                          f"or pick another {flag}")
+        raise OutputError(
+            f"{out} already holds a checkpoint ({CONFIG}); pass --overwrite to replace it, or pick another {flag}"
+        )
     check_output_dir(out, overwrite=True, flag=flag)
     check_outputs([out / WEIGHTS, out / CARD, out / CONFIG], overwrite=True, flag=flag)
 
@@ -154,7 +172,9 @@ def read_policy_config(path_or_name: str | Path) -> PolicyConfig:
         raise ValueError(f"{path / CONFIG} is not a valid policy config: {err!r}") from None
 
 
-def load_checkpoint(path_or_name: str | Path, device: str | torch.device = "cpu") -> tuple[ReferenceFlowModel, Normalizer, PolicyConfig]:
+def load_checkpoint(
+    path_or_name: str | Path, device: str | torch.device = "cpu"
+) -> tuple[ReferenceFlowModel, Normalizer, PolicyConfig]:
     """The model (in eval mode, on ``device``), its normaliser and its config."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -169,8 +189,10 @@ def load_checkpoint(path_or_name: str | Path, device: str | torch.device = "cpu"
     normalizer = Normalizer.from_tensors(tensors)
     dims = (config.model.encoder.state_dim, config.model.head.action_dim)
     if (normalizer.state_dim, normalizer.action_dim) != dims:
-        raise ValueError(f"{path / WEIGHTS}: normalizer dims {(normalizer.state_dim, normalizer.action_dim)} != config {dims}")
-    weights = {k[len(_MODEL_PREFIX):]: v for k, v in tensors.items() if k.startswith(_MODEL_PREFIX)}
+        raise ValueError(
+            f"{path / WEIGHTS}: normalizer dims {(normalizer.state_dim, normalizer.action_dim)} != config {dims}"
+        )
+    weights = {k[len(_MODEL_PREFIX) :]: v for k, v in tensors.items() if k.startswith(_MODEL_PREFIX)}
     model = build_model(config.model)
     try:
         model.load_state_dict(weights, strict=True)
@@ -179,8 +201,9 @@ def load_checkpoint(path_or_name: str | Path, device: str | torch.device = "cpu"
     return model.to(device).eval(), normalizer, config
 
 
-def export_policy(path_or_name: str | Path, out: str | Path, weights_dtype: str = "float16", *,
-                  overwrite: bool = False) -> Path:
+def export_policy(
+    path_or_name: str | Path, out: str | Path, weights_dtype: str = "float16", *, overwrite: bool = False
+) -> Path:
     """Copy a checkpoint to ``out`` with its weights stored as ``weights_dtype`` (e.g. to bundle it).
 
     ``out`` is checked before the source is loaded (:func:`check_checkpoint_out`): never the source itself, and
@@ -263,8 +286,10 @@ def default_policy(suite: str, tasks: Sequence[str] = ()) -> str:
     bundled policy of the suite was trained on all of them, naming the closest."""
     names = DEFAULT_POLICIES.get(suite)
     if names is None:
-        raise ValueError(f"no bundled policy for suite {suite!r} (suites with one: {', '.join(DEFAULT_POLICIES)}); "
-                         "pass --policy with a checkpoint directory")
+        raise ValueError(
+            f"no bundled policy for suite {suite!r} (suites with one: {', '.join(DEFAULT_POLICIES)}); "
+            "pass --policy with a checkpoint directory"
+        )
     if not tasks:
         return names[0]
     missing = {name: [t for t in tasks if t not in read_policy_config(name).tasks] for name in names}
@@ -272,8 +297,10 @@ def default_policy(suite: str, tasks: Sequence[str] = ()) -> str:
         if not missing[name]:
             return name
     best = min(names, key=lambda n: len(missing[n]))
-    raise ValueError(f"no bundled {suite} policy was trained on every task asked for: {best!r} lacks "
-                     f"{', '.join(missing[best])}; pass --policy with a checkpoint directory")
+    raise ValueError(
+        f"no bundled {suite} policy was trained on every task asked for: {best!r} lacks "
+        f"{', '.join(missing[best])}; pass --policy with a checkpoint directory"
+    )
 
 
 def resolve_checkpoint(path_or_name: str | Path) -> Path:

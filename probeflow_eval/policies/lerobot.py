@@ -32,13 +32,29 @@ from probeflow_eval.policies.sources import PolicyInfo
 INSTALL = "install it with `make lerobot` (Python 3.12, .venv-lerobot) and run .venv-lerobot/bin/probeflow-eval"
 
 #: LeRobot image keys each of our cameras answers to (LeRobot's env wrappers, its datasets' and openpi's names).
-AGENTVIEW_KEYS = ("observation.images.image", "observation.images.agentview", "observation.images.agentview_image",
-                  "observation.images.front", "observation.images.camera1", "observation.images.base_0_rgb",
-                  "observation.image")
-WRIST_KEYS = ("observation.images.image2", "observation.images.wrist_image", "observation.images.wrist",
-              "observation.images.eye_in_hand", "observation.images.camera2", "observation.images.left_wrist_0_rgb")
-CORNER2_KEYS = ("observation.image", "observation.images.image", "observation.images.corner2",
-                "observation.images.camera1")
+AGENTVIEW_KEYS = (
+    "observation.images.image",
+    "observation.images.agentview",
+    "observation.images.agentview_image",
+    "observation.images.front",
+    "observation.images.camera1",
+    "observation.images.base_0_rgb",
+    "observation.image",
+)
+WRIST_KEYS = (
+    "observation.images.image2",
+    "observation.images.wrist_image",
+    "observation.images.wrist",
+    "observation.images.eye_in_hand",
+    "observation.images.camera2",
+    "observation.images.left_wrist_0_rgb",
+)
+CORNER2_KEYS = (
+    "observation.image",
+    "observation.images.image",
+    "observation.images.corner2",
+    "observation.images.camera1",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +116,9 @@ def _read_json(ref: str, name: str, *, required: bool) -> dict[str, Any] | None:
                 raise FileNotFoundError(f"lerobot:{ref} has no {name}; expected a LeRobot save_pretrained folder")
             return None
     elif folder.exists() or ref.count("/") != 1 or ref.startswith(("/", ".", "~")):
-        raise FileNotFoundError(f"lerobot:{ref} is neither a LeRobot checkpoint folder nor a hub id like lerobot/smolvla_libero")
+        raise FileNotFoundError(
+            f"lerobot:{ref} is neither a LeRobot checkpoint folder nor a hub id like lerobot/smolvla_libero"
+        )
     else:
         from huggingface_hub import hf_hub_download
 
@@ -109,8 +127,10 @@ def _read_json(ref: str, name: str, *, required: bool) -> dict[str, Any] | None:
         except Exception as err:  # noqa: BLE001 - offline, unknown repo, missing file: one line either way
             if not required:
                 return None
-            raise FileNotFoundError(f"lerobot:{ref}: cannot fetch {name} from the hub ({type(err).__name__}); "
-                                    "pass a local checkpoint folder, or pre-download it") from None
+            raise FileNotFoundError(
+                f"lerobot:{ref}: cannot fetch {name} from the hub ({type(err).__name__}); "
+                "pass a local checkpoint folder, or pre-download it"
+            ) from None
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
@@ -124,15 +144,19 @@ def check_flow_matching(ref: str, config: dict[str, Any]) -> str:
         raise ValueError(f"lerobot:{ref}: its config.json names no LeRobot policy type; is it a LeRobot checkpoint?")
     if kind not in FLOW_MATCHING_TYPES or (kind == "multi_task_dit" and config.get("objective") != "flow_matching"):
         what = f"multi_task_dit with objective={config.get('objective')!r}" if kind == "multi_task_dit" else repr(kind)
-        raise ValueError(f"lerobot:{ref} is a {what} policy, not a flow-matching one this adapter drives; "
-                         f"supported: {', '.join(FLOW_MATCHING_TYPES)} (multi_task_dit with objective=flow_matching)")
+        raise ValueError(
+            f"lerobot:{ref} is a {what} policy, not a flow-matching one this adapter drives; "
+            f"supported: {', '.join(FLOW_MATCHING_TYPES)} (multi_task_dit with objective=flow_matching)"
+        )
     if config.get("adapt_to_pi_aloha"):
         raise ValueError(f"lerobot:{ref} is adapted to ALOHA (adapt_to_pi_aloha); no suite here speaks ALOHA joints")
     if config.get("use_visual_memory") or config.get("use_proprioceptive_memory"):
         raise ValueError(f"lerobot:{ref} uses pi05 observation memory, which this adapter does not feed")
     if (config.get("rtc_config") or {}).get("enabled"):
-        raise ValueError(f"lerobot:{ref} enables real-time chunking (rtc_config.enabled); RTC guidance is not a "
-                         "solver choice here: save the checkpoint with it off")
+        raise ValueError(
+            f"lerobot:{ref} enables real-time chunking (rtc_config.enabled); RTC guidance is not a "
+            "solver choice here: save the checkpoint with it off"
+        )
     if kind != "multi_task_dit" and config.get("n_obs_steps", 1) != 1:
         raise ValueError(f"lerobot:{ref} has n_obs_steps={config['n_obs_steps']}; {kind} takes one observation")
     return kind
@@ -152,14 +176,21 @@ def _rename_map(preprocessor: dict[str, Any] | None) -> dict[str, str]:
     return {}
 
 
-def feed_for(ref: str, config: dict[str, Any], preprocessor: dict[str, Any] | None, suite: str,
-             rename_map: dict[str, str] | None = None) -> Feed:
+def feed_for(
+    ref: str,
+    config: dict[str, Any],
+    preprocessor: dict[str, Any] | None,
+    suite: str,
+    rename_map: dict[str, str] | None = None,
+) -> Feed:
     """How ``suite``'s observations feed this checkpoint, or a ValueError naming what does not fit;
     ``rename_map`` replaces the saved one (lerobot-eval's ``--rename_map``)."""
     name = family_of(suite)
     if name is None:
-        raise ValueError(f"lerobot:{ref} cannot be fed suite {suite!r}: no LeRobot observation mapping for it "
-                         f"(mapped: LIBERO, robosuite_tasks, MetaWorld)")
+        raise ValueError(
+            f"lerobot:{ref} cannot be fed suite {suite!r}: no LeRobot observation mapping for it "
+            f"(mapped: LIBERO, robosuite_tasks, MetaWorld)"
+        )
     family = FAMILIES[name]
     inputs = config.get("input_features") or {}
     renames = _rename_map(preprocessor) if rename_map is None else rename_map
@@ -167,12 +198,16 @@ def feed_for(ref: str, config: dict[str, Any], preprocessor: dict[str, Any] | No
     state = inputs.get("observation.state")
     if state is None or list(state.get("shape", [])) != [family.state_dim]:
         got = "none" if state is None else f"shape {state.get('shape')}"
-        raise ValueError(f"lerobot:{ref} cannot be fed {suite}: it wants observation.state of shape "
-                         f"[{family.state_dim}] there, the checkpoint has {got}")
+        raise ValueError(
+            f"lerobot:{ref} cannot be fed {suite}: it wants observation.state of shape "
+            f"[{family.state_dim}] there, the checkpoint has {got}"
+        )
     action = (config.get("output_features") or {}).get("action", {})
     if list(action.get("shape", [])) != [family.action_dim]:
-        raise ValueError(f"lerobot:{ref} cannot act in {suite}: its actions have shape {action.get('shape')}, "
-                         f"the suite's [{family.action_dim}]")
+        raise ValueError(
+            f"lerobot:{ref} cannot act in {suite}: its actions have shape {action.get('shape')}, "
+            f"the suite's [{family.action_dim}]"
+        )
     cameras, sizes = [], set()
     for key, feature in inputs.items():
         if feature.get("type") != "VISUAL" or ".empty_camera_" in key:
@@ -181,8 +216,10 @@ def feed_for(ref: str, config: dict[str, Any], preprocessor: dict[str, Any] | No
         ours = next((o for o, names in family.cameras.items() if given in names), None)
         if ours is None or any(o == ours for _, o in cameras):
             known = "; ".join(f"{o}: {', '.join(n)}" for o, n in family.cameras.items())
-            raise ValueError(f"lerobot:{ref} cannot be fed {suite}: no camera there for its image {given!r} "
-                             f"(cameras and the keys they answer to: {known})")
+            raise ValueError(
+                f"lerobot:{ref} cannot be fed {suite}: no camera there for its image {given!r} "
+                f"(cameras and the keys they answer to: {known})"
+            )
         cameras.append((given, ours))
         sizes.add(tuple(int(s) for s in feature["shape"][-2:]))
     if len(sizes) > 1:
@@ -221,27 +258,51 @@ class LeRobotSource:
                 unfit[suite] = str(err)
         horizon = chunk_length(config)
         steps = config.get("num_steps") or config.get("num_inference_steps")  # smolvla / pi0, pi05, multi_task_dit
-        return PolicyInfo(tasks=(), horizon=horizon, n_action_steps=min(int(config["n_action_steps"]), horizon),
-                          env_options=env_options, unfit=unfit, any_image_size=True,
-                          native_solver=f"euler:n={int(steps)}" if isinstance(steps, int) and steps > 0 else None)
+        return PolicyInfo(
+            tasks=(),
+            horizon=horizon,
+            n_action_steps=min(int(config["n_action_steps"]), horizon),
+            env_options=env_options,
+            unfit=unfit,
+            any_image_size=True,
+            native_solver=f"euler:n={int(steps)}" if isinstance(steps, int) and steps > 0 else None,
+        )
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
-             rename_map: dict[str, str] | None = None) -> Any:
+    def load(
+        self,
+        ref: str,
+        *,
+        solver: Any,
+        device: str,
+        n_action_steps: int | None,
+        suite: str | None = None,
+        rename_map: dict[str, str] | None = None,
+    ) -> Any:
         from probeflow_eval.policies.flow_policy import FlowPolicy
 
         if suite is None:
-            raise ValueError(f"lerobot:{ref}: say which suite it will be fed (load_policy(..., suite=...)); "
-                             "the observation mapping is per suite")
+            raise ValueError(
+                f"lerobot:{ref}: say which suite it will be fed (load_policy(..., suite=...)); "
+                "the observation mapping is per suite"
+            )
         config, preprocessor = self._read(ref)
         feed = feed_for(ref, config, preprocessor, suite, rename_map)
-        has_rename_step = any(st.get("registry_name") == "rename_observations_processor"
-                              for st in (preprocessor or {}).get("steps", []))
+        has_rename_step = any(
+            st.get("registry_name") == "rename_observations_processor" for st in (preprocessor or {}).get("steps", [])
+        )
         model = load_model(ref, feed, device=device, rename_map=rename_map if has_rename_step else None)
-        return FlowPolicy(model, solver, n_action_steps=n_action_steps or min(model.n_action_steps, model.chunk_length),
-                          state_index=tuple(range(feed.state_dim)), device=device)
+        return FlowPolicy(
+            model,
+            solver,
+            n_action_steps=n_action_steps or min(model.n_action_steps, model.chunk_length),
+            state_index=tuple(range(feed.state_dim)),
+            device=device,
+        )
 
 
-def load_model(ref: str, feed: Feed, *, device: str = "cpu", rename_map: dict[str, str] | None = None) -> LeRobotFlowModel:
+def load_model(
+    ref: str, feed: Feed, *, device: str = "cpu", rename_map: dict[str, str] | None = None
+) -> LeRobotFlowModel:
     """The checkpoint (weights and both processor pipelines) as a :class:`LeRobotFlowModel` on ``device``;
     ``rename_map`` replaces the pre-processor's saved one, as lerobot-eval does (None keeps it)."""
     require_lerobot()
@@ -309,7 +370,9 @@ class LeRobotFlowModel(nn.Module):
         out: dict[str, Any] = {"observation.state": state.float()}
         for key, ours in self.feed.cameras:
             if ours not in obs:
-                raise ValueError(f"obs has no {ours!r}, which this policy reads as {key}; make the env with {ours}=True")
+                raise ValueError(
+                    f"obs has no {ours!r}, which this policy reads as {key}; make the env with {ours}=True"
+                )
             out[key] = obs[ours].movedim(-1, -3).float() / 255.0
         out["task"] = self.instructions(obs, state.shape[0])
         return out
@@ -326,6 +389,7 @@ class LeRobotFlowModel(nn.Module):
                 from probeflow_eval.envs import get_suite
 
                 return [get_suite(self.feed.suite).instruction(t) for t in texts]
-        raise ValueError("a LeRobot policy needs the instruction: reset(task=...) or obs['instruction'], a string "
-                         f"or a list of one per row ({rows} rows)")
-
+        raise ValueError(
+            "a LeRobot policy needs the instruction: reset(task=...) or obs['instruction'], a string "
+            f"or a list of one per row ({rows} rows)"
+        )

@@ -20,7 +20,7 @@ from torch import nn
 
 from probeflow_eval.registry import Registry
 
-ARCHITECTURES: Registry[type["Head"]] = Registry("architecture")
+ARCHITECTURES: Registry[type[Head]] = Registry("architecture")
 
 
 def register_architecture(name: str):
@@ -40,7 +40,9 @@ def _check(condition: bool, what: str, got: Any) -> None:
 def _positive_ints(obj: Any, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
-        _check(isinstance(value, int) and not isinstance(value, bool) and value >= 1, f"{name} must be an int >= 1", value)
+        _check(
+            isinstance(value, int) and not isinstance(value, bool) and value >= 1, f"{name} must be an int >= 1", value
+        )
 
 
 def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
@@ -52,7 +54,9 @@ def config_from_dict(cls: type, data: dict[str, Any]) -> Any:
     if unknown:
         raise ValueError(f"unknown {cls.__name__} keys {unknown}; expected some of: {', '.join(fields)}")
     hints = typing.get_type_hints(cls)
-    values = {k: tuple(v) if isinstance(v, list) and typing.get_origin(hints[k]) is tuple else v for k, v in data.items()}
+    values = {
+        k: tuple(v) if isinstance(v, list) and typing.get_origin(hints[k]) is tuple else v for k, v in data.items()
+    }
     return cls(**values)
 
 
@@ -129,7 +133,11 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         head_cls = ARCHITECTURES.get(self.arch)
-        _check(isinstance(self.head, head_cls.Config), f"head of arch {self.arch!r} must be a {head_cls.Config.__name__}", self.head)
+        _check(
+            isinstance(self.head, head_cls.Config),
+            f"head of arch {self.arch!r} must be a {head_cls.Config.__name__}",
+            self.head,
+        )
         _check(
             self.head.cond_dim == self.encoder.cond_dim,
             f"head.cond_dim must equal encoder.cond_dim={self.encoder.cond_dim}",
@@ -144,7 +152,11 @@ class ModelConfig:
         if not isinstance(data, dict) or set(data) != {"arch", "encoder", "head"}:
             raise ValueError(f"model config must have exactly the keys arch, encoder, head, got {data!r}")
         head_cls = ARCHITECTURES.get(data["arch"])
-        return cls(data["arch"], config_from_dict(EncoderConfig, data["encoder"]), config_from_dict(head_cls.Config, data["head"]))
+        return cls(
+            data["arch"],
+            config_from_dict(EncoderConfig, data["encoder"]),
+            config_from_dict(head_cls.Config, data["head"]),
+        )
 
 
 # ----------------------------------------------------------------- layers
@@ -335,7 +347,9 @@ class _DiTBlock(nn.Module):
     def forward(self, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         shift1, scale1, gate1, shift2, scale2, gate2 = self.ada(c).chunk(6, dim=1)
         b, n, w = h.shape
-        q, k, v = self.qkv(_modulate(self.norm1(h), shift1, scale1)).view(b, n, 3, self.heads, w // self.heads).unbind(2)
+        q, k, v = (
+            self.qkv(_modulate(self.norm1(h), shift1, scale1)).view(b, n, 3, self.heads, w // self.heads).unbind(2)
+        )
         attn = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
         h = h + gate1[:, None] * self.proj(attn.transpose(1, 2).reshape(b, n, w))
         return h + gate2[:, None] * self.mlp(_modulate(self.norm2(h), shift2, scale2))
@@ -367,7 +381,9 @@ class DiTHead(Head):
         heads = max(1, width // 64)  # heads of about 64 channels
         if width % heads:
             raise ValueError(f"dit: width must be divisible by width // 64 = {heads} attention heads, got {width}")
-        return DiTConfig(horizon=horizon, action_dim=action_dim, cond_dim=cond_dim, width=width, layers=blocks, heads=heads)
+        return DiTConfig(
+            horizon=horizon, action_dim=action_dim, cond_dim=cond_dim, width=width, layers=blocks, heads=heads
+        )
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         c = F.silu(self.time(timestep_embedding(t, self.config.time_dim).to(x.dtype)) + self.cond(cond))

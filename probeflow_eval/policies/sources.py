@@ -49,8 +49,16 @@ class PolicySource(Protocol):
         """The folder the policy loads from and the files that decide what it computes (weights, configs,
         processors), for :func:`pin_policy`; None when they cannot be located (a hub id not on this disk)."""
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
-             rename_map: dict[str, str] | None = None) -> Any:
+    def load(
+        self,
+        ref: str,
+        *,
+        solver: Any,
+        device: str,
+        n_action_steps: int | None,
+        suite: str | None = None,
+        rename_map: dict[str, str] | None = None,
+    ) -> Any:
         """``suite``: the suite it will be fed (a source whose observation mapping is per suite needs it);
         ``rename_map``: replaces a LeRobot checkpoint's saved observation rename map (None keeps it)."""
 
@@ -75,14 +83,21 @@ def describe_policy(spec: str | Path) -> PolicyInfo:
     return POLICY_SOURCES.get(source).describe(ref)
 
 
-def load_policy(spec: str | Path, solver: Any = "euler:n=10", device: str = "cpu", *,
-                n_action_steps: int | None = None, suite: str | None = None,
-                rename_map: dict[str, str] | None = None) -> Any:
+def load_policy(
+    spec: str | Path,
+    solver: Any = "euler:n=10",
+    device: str = "cpu",
+    *,
+    n_action_steps: int | None = None,
+    suite: str | None = None,
+    rename_map: dict[str, str] | None = None,
+) -> Any:
     """A :class:`~probeflow_eval.policies.FlowPolicy` for any policy spec; ``suite``: the suite it will be fed;
     ``rename_map``: replaces a LeRobot checkpoint's saved rename map, as lerobot-eval's ``--rename_map`` does."""
     source, ref = split_spec(spec)
-    return POLICY_SOURCES.get(source).load(ref, solver=solver, device=device, n_action_steps=n_action_steps,
-                                           suite=suite, rename_map=rename_map)
+    return POLICY_SOURCES.get(source).load(
+        ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite, rename_map=rename_map
+    )
 
 
 def pin_policy(spec: str | Path) -> dict[str, Any]:
@@ -120,15 +135,21 @@ def check_pin(pin: dict[str, Any], now: dict[str, Any] | None = None, *, what: s
     try:
         current = pin_policy(pin["location"])
     except (FileNotFoundError, ValueError) as err:
-        raise ValueError(f"{what} was made with the checkpoint at {pin['location']}, which cannot be read now "
-                         f"({' '.join(str(err).split())})") from None
+        raise ValueError(
+            f"{what} was made with the checkpoint at {pin['location']}, which cannot be read now "
+            f"({' '.join(str(err).split())})"
+        ) from None
     if current["sha256"] != pin["sha256"]:
-        raise ValueError(f"the checkpoint at {pin['location']} changed since {what} was made (sha256 "
-                         f"{pin['sha256'][:12]} then, {current['sha256'][:12]} now); its results would mix two "
-                         "policies: restore it, or run into another --out")
+        raise ValueError(
+            f"the checkpoint at {pin['location']} changed since {what} was made (sha256 "
+            f"{pin['sha256'][:12]} then, {current['sha256'][:12]} now); its results would mix two "
+            "policies: restore it, or run into another --out"
+        )
     if now is not None and now.get("location") != pin["location"]:
-        raise ValueError(f"{what} was made with the checkpoint at {pin['location']}, but --policy {now['spec']} "
-                         f"is {now.get('location')}; run into another --out")
+        raise ValueError(
+            f"{what} was made with the checkpoint at {pin['location']}, but --policy {now['spec']} "
+            f"is {now.get('location')}; run into another --out"
+        )
     return pin["location"]
 
 
@@ -145,11 +166,23 @@ class CheckpointSource:
         from probeflow_eval.policies.checkpoint import read_policy_config
 
         config = read_policy_config(ref)
-        return PolicyInfo(tasks=tuple(config.tasks), horizon=config.model.head.horizon,
-                          n_action_steps=config.n_action_steps, suite=(config.dataset or {}).get("suite"))
+        return PolicyInfo(
+            tasks=tuple(config.tasks),
+            horizon=config.model.head.horizon,
+            n_action_steps=config.n_action_steps,
+            suite=(config.dataset or {}).get("suite"),
+        )
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
-             rename_map: dict[str, str] | None = None) -> Any:
+    def load(
+        self,
+        ref: str,
+        *,
+        solver: Any,
+        device: str,
+        n_action_steps: int | None,
+        suite: str | None = None,
+        rename_map: dict[str, str] | None = None,
+    ) -> Any:
         from probeflow_eval.policies.checkpoint import load_checkpoint_policy
 
         if rename_map:
@@ -158,6 +191,7 @@ class CheckpointSource:
 
 
 POLICY_SOURCES.register(NATIVE)(CheckpointSource())
+
 
 class LazySource:
     """A source whose module is imported when a policy of it is first described or loaded."""
@@ -176,10 +210,19 @@ class LazySource:
     def files(self, ref: str) -> tuple[Path, list[Path]] | None:
         return self._source().files(ref)
 
-    def load(self, ref: str, *, solver: Any, device: str, n_action_steps: int | None, suite: str | None = None,
-             rename_map: dict[str, str] | None = None) -> Any:
-        return self._source().load(ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite,
-                                   rename_map=rename_map)
+    def load(
+        self,
+        ref: str,
+        *,
+        solver: Any,
+        device: str,
+        n_action_steps: int | None,
+        suite: str | None = None,
+        rename_map: dict[str, str] | None = None,
+    ) -> Any:
+        return self._source().load(
+            ref, solver=solver, device=device, n_action_steps=n_action_steps, suite=suite, rename_map=rename_map
+        )
 
 
 #: LeRobot's flow-matching policies, ``lerobot:PATH_OR_HUB_ID`` (lerobot itself is imported only on use).

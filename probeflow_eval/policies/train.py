@@ -71,7 +71,9 @@ class TrainConfig:
         if self.state_keys is not None:
             keys = tuple(self.state_keys) if isinstance(self.state_keys, (list, tuple)) else None
             if not keys or not all(isinstance(k, str) and k.strip() for k in keys):
-                raise ValueError(f"state_keys must be None (the whole state) or a non-empty list of regexes, got {self.state_keys!r}")
+                raise ValueError(
+                    f"state_keys must be None (the whole state) or a non-empty list of regexes, got {self.state_keys!r}"
+                )
             for key in keys:
                 try:
                     re.compile(key)
@@ -81,19 +83,33 @@ class TrainConfig:
         for name in ("use_task_id", "progress"):
             _require(isinstance(getattr(self, name), bool), f"{name} must be a bool", getattr(self, name))
         for name in ("horizon", "n_action_steps", "width", "blocks", "steps", "batch_size"):
-            _require(is_int(getattr(self, name)) and getattr(self, name) >= 1, f"{name} must be an int >= 1", getattr(self, name))
-        _require(is_int(self.warmup_steps) and self.warmup_steps >= 0, "warmup_steps must be an int >= 0", self.warmup_steps)
+            _require(
+                is_int(getattr(self, name)) and getattr(self, name) >= 1,
+                f"{name} must be an int >= 1",
+                getattr(self, name),
+            )
+        _require(
+            is_int(self.warmup_steps) and self.warmup_steps >= 0, "warmup_steps must be an int >= 0", self.warmup_steps
+        )
         _require(is_int(self.seed), "seed must be an int", self.seed)
-        _require(self.n_action_steps <= self.horizon, f"n_action_steps must be <= horizon={self.horizon}", self.n_action_steps)
+        _require(
+            self.n_action_steps <= self.horizon,
+            f"n_action_steps must be <= horizon={self.horizon}",
+            self.n_action_steps,
+        )
         for name in ("lr", "weight_decay", "grad_clip"):
             value = getattr(self, name)
-            _require(_is_number(value) and math.isfinite(value) and value >= 0, f"{name} must be a finite number >= 0", value)
+            _require(
+                _is_number(value) and math.isfinite(value) and value >= 0, f"{name} must be a finite number >= 0", value
+            )
         _require(self.lr > 0, "lr must be > 0", self.lr)
         _require(self.t_sampling in T_SAMPLING, f"t_sampling must be one of {', '.join(T_SAMPLING)}", self.t_sampling)
         try:
             torch.device(self.device)
         except (RuntimeError, TypeError):
-            raise ValueError(f"device must be a torch device string like 'cpu' or 'cuda:0', got {self.device!r}") from None
+            raise ValueError(
+                f"device must be a torch device string like 'cpu' or 'cuda:0', got {self.device!r}"
+            ) from None
         self.model_config(state_dim=1, action_dim=1, n_tasks=0)  # arch name and width/blocks fit the head
 
     @classmethod
@@ -170,13 +186,16 @@ class Examples:
 
 
 def select_state(dataset: DemoDataset, tasks: tuple[str, ...], keys: tuple[str, ...] | None) -> tuple[int, ...] | None:
-    """State columns whose slice name fully matches one of ``keys``; the same columns for every task, or a ValueError."""
+    """State columns whose slice name fully matches one of ``keys``; the same columns for every task, or a
+    ValueError."""
     if keys is None:
         return None
     layouts = dataset.meta.get("state_layout")
     if not layouts:
-        raise ValueError(f"state_keys needs the state's slice names, and {dataset.root}/meta.json has no state_layout "
-                         "(collect with an env that names them: LIBERO, robosuite)")
+        raise ValueError(
+            f"state_keys needs the state's slice names, and {dataset.root}/meta.json has no state_layout "
+            "(collect with an env that names them: LIBERO, robosuite)"
+        )
     chosen: dict[tuple[int, ...], list[str]] = {}
     for task in tasks:
         index, i = [], 0
@@ -186,8 +205,10 @@ def select_state(dataset: DemoDataset, tasks: tuple[str, ...], keys: tuple[str, 
             i += width
         chosen.setdefault(tuple(index), []).append(task)
     if len(chosen) > 1:
-        raise ValueError(f"state_keys {list(keys)} pick different state columns in different tasks "
-                         f"({'; '.join(f'{len(v)} task(s) e.g. {v[0]}: {len(k)} columns' for k, v in chosen.items())})")
+        raise ValueError(
+            f"state_keys {list(keys)} pick different state columns in different tasks "
+            f"({'; '.join(f'{len(v)} task(s) e.g. {v[0]}: {len(k)} columns' for k, v in chosen.items())})"
+        )
     index = next(iter(chosen))
     if not index:
         names = sorted({n for t in tasks for n, _ in layouts[t]})
@@ -205,7 +226,9 @@ def select_tasks(dataset: DemoDataset, tasks: tuple[str, ...] | None) -> tuple[s
     return tasks
 
 
-def collect_examples(dataset: DemoDataset, tasks: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+def collect_examples(
+    dataset: DemoDataset, tasks: tuple[str, ...]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     """Raw (state, action, last-row, task index) arrays over every successful episode of ``tasks``."""
     states, actions, last, index, episodes = [], [], [], [], 0
     offset = 0
@@ -236,7 +259,9 @@ def sample_t(n: int, how: str, generator: torch.Generator, device: torch.device)
     return 0.999 * (1 - beta)
 
 
-def fm_loss(model: ReferenceFlowModel, obs: dict[str, torch.Tensor], x1: torch.Tensor, t: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+def fm_loss(
+    model: ReferenceFlowModel, obs: dict[str, torch.Tensor], x1: torch.Tensor, t: torch.Tensor, x0: torch.Tensor
+) -> torch.Tensor:
     tt = t.view(-1, 1, 1)
     v = model.velocity(tt * x1 + (1 - tt) * x0, t, model.encode(obs))
     return F.mse_loss(v, x1 - x0)
@@ -306,8 +331,15 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
     last_loss = _fit(model, data, config, device)
     seconds = time.perf_counter() - started
     final = evaluate_loss(model, data, config.horizon, config.seed)
-    log.info("trained %s for %d steps in %.1fs: final batch loss %.4f, train loss %.4f (was %.4f)",
-             config.arch, config.steps, seconds, last_loss, final, initial)
+    log.info(
+        "trained %s for %d steps in %.1fs: final batch loss %.4f, train loss %.4f (was %.4f)",
+        config.arch,
+        config.steps,
+        seconds,
+        last_loss,
+        final,
+        initial,
+    )
 
     summary = {
         "initial_train_loss": initial,
@@ -319,9 +351,15 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
         "episodes": episodes,
         "torch_threads": torch.get_num_threads(),
     }
-    policy_config = PolicyConfig(model=model_config, tasks=tasks, n_action_steps=config.n_action_steps,
-                                 state_index=state_index, train=config.to_dict(),
-                                 dataset=_dataset_summary(dataset, tasks), training=summary)
+    policy_config = PolicyConfig(
+        model=model_config,
+        tasks=tasks,
+        n_action_steps=config.n_action_steps,
+        state_index=state_index,
+        train=config.to_dict(),
+        dataset=_dataset_summary(dataset, tasks),
+        training=summary,
+    )
     # the card goes with the weights and config, so a failed save leaves no card of a checkpoint that is not there
     return save_policy(model.cpu(), normalizer, policy_config, out_dir, card=_model_card(Path(out_dir), policy_config))
 
@@ -362,7 +400,9 @@ def _dataset_summary(dataset: DemoDataset, tasks: tuple[str, ...]) -> dict[str, 
     summary = {k: dataset.meta[k] for k in keep if k in dataset.meta}
     summary["path"] = str(Path(dataset.root).resolve())
     summary["episodes"] = {
-        t: {"total": int(len(d.success)), "successful": int(np.sum(d.success))} for t, d in dataset.tasks.items() if t in tasks
+        t: {"total": int(len(d.success)), "successful": int(np.sum(d.success))}
+        for t, d in dataset.tasks.items()
+        if t in tasks
     }
     return summary
 
@@ -388,8 +428,8 @@ def _model_card(path: Path, config: PolicyConfig) -> str:
         "```json",
         json.dumps(train, indent=2, sort_keys=True),
         "```",
-        f"Train loss {training.get('initial_train_loss', math.nan):.4f} -> {training.get('final_train_loss', math.nan):.4f} "
-        f"in {training.get('seconds')} s.",
+        f"Train loss {training.get('initial_train_loss', math.nan):.4f} -> "
+        f"{training.get('final_train_loss', math.nan):.4f} in {training.get('seconds')} s.",
         "",
         "## Success by solver",
         "Not measured yet: run `probeflow-eval` evaluation on this checkpoint and paste the table here.",

@@ -81,6 +81,53 @@ def word_tokenizer(out: Path, *, model_max_length: int = 512) -> None:
     fast.save_pretrained(out)
 
 
+#: SmolVLM2 sizes for :func:`smolvlm_folder`: (text config, vision config, pixel-shuffle scale factor); ``real`` is
+#: SmolVLM2-500M-Video-Instruct's published layout
+_SMOLVLM_SIZES: dict[str, tuple[dict[str, Any], dict[str, Any], int]] = {
+    "tiny": (
+        dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=4,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=8,
+            vocab_size=64,
+        ),
+        dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            image_size=64,
+            patch_size=16,
+        ),
+        2,
+    ),
+    "real": (
+        dict(
+            hidden_size=960,
+            intermediate_size=2560,
+            num_hidden_layers=32,
+            num_attention_heads=15,
+            num_key_value_heads=5,
+            head_dim=64,
+            vocab_size=49280,
+            rope_theta=100000.0,
+        ),
+        dict(
+            hidden_size=768,
+            intermediate_size=3072,
+            num_hidden_layers=12,
+            num_attention_heads=12,
+            image_size=512,
+            patch_size=16,
+        ),
+        4,
+    ),
+}
+
+
 def smolvlm_folder(out: Path, size: str) -> Path:
     """A SmolVLM2 config + processor: ``tiny`` or ``real`` (SmolVLM2-500M-Video-Instruct's published sizes)."""
     from transformers import (
@@ -91,50 +138,12 @@ def smolvlm_folder(out: Path, size: str) -> Path:
         SmolVLMVideoProcessor,
     )
 
-    if size == "tiny":
-        text = dict(
-            hidden_size=32,
-            intermediate_size=64,
-            num_hidden_layers=4,
-            num_attention_heads=4,
-            num_key_value_heads=2,
-            head_dim=8,
-            vocab_size=64,
-        )
-        vision = dict(
-            hidden_size=32,
-            intermediate_size=64,
-            num_hidden_layers=2,
-            num_attention_heads=4,
-            image_size=64,
-            patch_size=16,
-        )
-        scale = 2
-    else:
-        text = dict(
-            hidden_size=960,
-            intermediate_size=2560,
-            num_hidden_layers=32,
-            num_attention_heads=15,
-            num_key_value_heads=5,
-            head_dim=64,
-            vocab_size=49280,
-            rope_theta=100000.0,
-        )
-        vision = dict(
-            hidden_size=768,
-            intermediate_size=3072,
-            num_hidden_layers=12,
-            num_attention_heads=12,
-            image_size=512,
-            patch_size=16,
-        )
-        scale = 4
+    text, vision, scale = _SMOLVLM_SIZES[size]
     out.mkdir(parents=True, exist_ok=True)
     word_tokenizer(out)
     config = SmolVLMConfig(
         text_config=dict(model_type="llama", max_position_embeddings=8192, **text),
-        vision_config=vision,
+        vision_config=dict(vision),
         scale_factor=scale,
         image_token_id=SPECIAL.index("<image>"),
     )

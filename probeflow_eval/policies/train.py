@@ -307,20 +307,10 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
     dataset = load_dataset(dataset_dir)
     tasks = select_tasks(dataset, config.tasks)
     state_index = select_state(dataset, tasks, config.state_keys)
-    states, actions, last, index, episodes = collect_examples(dataset, tasks)
-    if state_index is not None:
-        states = states[:, list(state_index)]
-    normalizer = Normalizer.fit(torch.from_numpy(states), torch.from_numpy(actions))
     device = torch.device(config.device)
-    data = Examples(
-        states=normalizer.normalize_state(torch.from_numpy(states)),
-        actions=normalizer.normalize_action(torch.from_numpy(actions)),
-        last=torch.from_numpy(last),
-        task_index=torch.from_numpy(index),
-        episodes=episodes,
-    ).to(device)
+    data, normalizer = _normalized_examples(dataset, tasks, state_index, device)
     n_tasks = len(tasks) if config.use_task_id and len(tasks) > 1 else 0
-    model_config = config.model_config(states.shape[1], dataset.action_dim, n_tasks)
+    model_config = config.model_config(data.states.shape[1], dataset.action_dim, n_tasks)
     with torch.random.fork_rng(devices=[]):  # weights from the seed, without touching the caller's RNG
         torch.manual_seed(config.seed)
         model = build_model(model_config)
@@ -348,7 +338,7 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
         "seconds": round(seconds, 2),
         "steps_per_s": round(config.steps / seconds, 2) if seconds > 0 else None,
         "examples": len(data),
-        "episodes": episodes,
+        "episodes": data.episodes,
         "torch_threads": torch.get_num_threads(),
     }
     policy_config = PolicyConfig(
@@ -362,6 +352,25 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
     )
     # the card goes with the weights and config, so a failed save leaves no card of a checkpoint that is not there
     return save_policy(model.cpu(), normalizer, policy_config, out_dir, card=_model_card(Path(out_dir), policy_config))
+
+
+def _normalized_examples(
+    dataset: DemoDataset, tasks: tuple[str, ...], state_index: tuple[int, ...] | None, device: torch.device
+) -> tuple[Examples, Normalizer]:
+    """Every (state, action chunk) example of ``tasks``, on the state columns kept, normalised by a normalizer fit
+    on them."""
+    states, actions, last, index, episodes = collect_examples(dataset, tasks)
+    if state_index is not None:
+        states = states[:, list(state_index)]
+    normalizer = Normalizer.fit(torch.from_numpy(states), torch.from_numpy(actions))
+    data = Examples(
+        states=normalizer.normalize_state(torch.from_numpy(states)),
+        actions=normalizer.normalize_action(torch.from_numpy(actions)),
+        last=torch.from_numpy(last),
+        task_index=torch.from_numpy(index),
+        episodes=episodes,
+    ).to(device)
+    return data, normalizer
 
 
 def _fit(model: ReferenceFlowModel, data: Examples, config: TrainConfig, device: torch.device) -> float:

@@ -16,7 +16,7 @@ LEROBOT_TORCH ?= torch==2.14.1 torchvision==0.29.1
 LEROBOT_EXTRAS ?= dev,metaworld,libero,lerobot
 LEROBOT_TESTS := tests/lerobot_adapter
 
-.PHONY: run test bench install lerobot clean
+.PHONY: run test test-fast bench install lerobot clean
 
 $(VENV)/.installed: pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -47,6 +47,12 @@ test: $(VENV)/.installed $(LEROBOT_VENV)/.installed
 	$(PY) -m pytest -q --ignore=$(LEROBOT_TESTS) || status=1; \
 	$(LEROBOT_PY) -m pytest -q $(LEROBOT_TESTS) || status=1; \
 	exit $$status
+
+# The fast loop while working: lint, then the tests that need no simulator (not marked sim, slow or system), without
+# building .venv-lerobot. `make test` is the whole suite, what CI runs.
+test-fast: $(VENV)/.installed
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
+	$(PY) -m pytest -q -m "not sim and not slow and not system" --ignore=$(LEROBOT_TESTS)
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/solver_overhead.py

@@ -40,3 +40,14 @@ def checkpoint(tmp_path_factory):
     )
     assert res.exit_code == 0, res.output
     return root / "ckpt"
+
+
+#: fixtures that run a simulator: a test that uses one is a ``sim`` test whether or not it says so, so
+#: ``make test-fast`` (``-m "not sim and not slow and not system"``) never starts MetaWorld or LIBERO
+SIM_FIXTURES = frozenset({"checkpoint"})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SIM_FIXTURES & set(getattr(item, "fixturenames", ())) and not item.get_closest_marker("sim"):
+            item.add_marker(pytest.mark.sim)

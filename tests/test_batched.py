@@ -41,6 +41,7 @@ def test_row_linear_gives_each_row_what_it_gets_alone():
         ("dit", DiTConfig(horizon=8, action_dim=4, cond_dim=64, width=64, layers=1)),
     ],
 )
+@pytest.mark.slow
 def test_predict_rows_equals_each_episode_alone_for_per_sample_solvers(arch, head):
     torch.manual_seed(0)
     model = build_model(ModelConfig(arch, EncoderConfig(state_dim=6, cond_dim=64, hidden=64), head))

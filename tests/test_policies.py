@@ -417,6 +417,7 @@ def test_training_uses_only_successful_episodes_and_records_its_recipe(checkpoin
     assert "package_version" in raw and "probeflow-eval train" in (checkpoint / "MODEL_CARD.md").read_text()
 
 
+@pytest.mark.slow
 def test_training_lowers_the_loss_and_learns_both_modes(dataset, tmp_path):
     config = tiny(tasks=("push-v3",), steps=300, width=64, blocks=2, batch_size=64, lr=3e-3, warmup_steps=10)
     path = train_policy(dataset, tmp_path / "bimodal", config)

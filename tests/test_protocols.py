@@ -120,8 +120,8 @@ def test_a_report_refuses_runs_made_under_different_protocols(tmp_path):
     check_one_protocol([{"config": {"protocol": "project"}}, {"config": {}}], ["a", "b"])
 
 
-def test_the_readme_protocol_table_is_the_registrys():
-    readme = (ROOT / "README.md").read_text()
+def test_the_docs_protocol_table_is_the_registrys():
+    readme = (ROOT / "docs" / "protocols.md").read_text()
     assert protocols_markdown() in readme
     assert set(re.findall(r"^\| `(\w+)` \|", protocols_markdown(), re.M)) == set(list_protocols())
 

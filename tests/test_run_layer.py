@@ -192,6 +192,7 @@ def _committed_reports():
 
 
 @pytest.mark.parametrize("report,runs,fidelity", list(_committed_reports()))
+@pytest.mark.system
 def test_committed_reports_regenerate_with_identical_table_rows(tmp_path, report, runs, fidelity):
     from probeflow_eval.report import write_markdown
 

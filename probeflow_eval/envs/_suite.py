@@ -45,9 +45,13 @@ def import_optional(module: str, *, extra: str) -> ModuleType:
     try:
         return importlib.import_module(module)
     except ModuleNotFoundError as err:
-        raise MissingDependencyError(
-            f"{module!r} is not installed; install it with: pip install 'probeflow-eval[{extra}]'"
-        ) from err
+        missing = err.name or module
+        what = (
+            f"{module!r} is not installed"
+            if missing.split(".")[0] == module.split(".")[0]
+            else f"{module!r} cannot be imported: it needs {missing!r}, which is not installed"
+        )
+        raise MissingDependencyError(f"{what}; install it with: pip install 'probeflow-eval[{extra}]'") from err
 
 
 class Suite(abc.ABC):

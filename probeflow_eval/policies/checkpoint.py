@@ -256,9 +256,10 @@ def check_device(device: str | torch.device) -> None:
 
 # --------------------------------------------------------------- bundled
 def policies_dir() -> Path:
-    """Where bundled policies live: ``$PROBEFLOW_POLICIES_DIR``, else the repository's ``policies/``."""
+    """Where bundled policies live: ``$PROBEFLOW_POLICIES_DIR``, else the package's own ``bundled/`` (package
+    data, so an installed wheel has them too)."""
     override = os.environ.get(ENV_DIR)
-    return Path(override) if override else Path(__file__).resolve().parents[2] / "policies"
+    return Path(override) if override else Path(__file__).resolve().parent / "bundled"
 
 
 def bundled_policies() -> Registry[Path]:

@@ -135,10 +135,13 @@ def check_pin(pin: dict[str, Any], now: dict[str, Any] | None = None, *, what: s
     try:
         current = pin_policy(pin["location"])
     except (FileNotFoundError, ValueError) as err:
-        raise ValueError(
-            f"{what} was made with the checkpoint at {pin['location']}, which cannot be read now "
-            f"({' '.join(str(err).split())})"
-        ) from None
+        moved = _bundled_now(pin)
+        if moved is None:
+            raise ValueError(
+                f"{what} was made with the checkpoint at {pin['location']}, which cannot be read now "
+                f"({' '.join(str(err).split())})"
+            ) from None
+        pin, current = {**pin, "location": moved["location"]}, moved
     if current["sha256"] != pin["sha256"]:
         raise ValueError(
             f"the checkpoint at {pin['location']} changed since {what} was made (sha256 "
@@ -151,6 +154,20 @@ def check_pin(pin: dict[str, Any], now: dict[str, Any] | None = None, *, what: s
             f"is {now.get('location')}; run into another --out"
         )
     return pin["location"]
+
+
+def _bundled_now(pin: dict[str, Any]) -> dict[str, Any] | None:
+    """The pin of the bundled policy a stored pin named, where it is installed now, or None.
+
+    A run of a bundled policy stores the folder it was loaded from, which is another path on every machine and
+    in every install (a checkout, a wheel); the bundled name and the weights' hash are what identify it, so the
+    hash check still refuses a bundled policy that changed."""
+    from probeflow_eval.policies.checkpoint import bundled_policies
+
+    source, ref = split_spec(pin["spec"])
+    if source != NATIVE or ref not in bundled_policies():
+        return None
+    return pin_policy(ref)
 
 
 class CheckpointSource:

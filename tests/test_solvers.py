@@ -40,7 +40,7 @@ def test_convergence_order(name, problem):
     """Halving the step must cut the error by 2^order (the measured order is within 0.3 of the claim)."""
     x0, cond = problem.make(8, gen())
     exact = problem.exact(x0, cond)
-    ns = (8, 16, 32)
+    ns = SOLVERS.get(name).order_steps
     errors = [(with_steps(name, n).solve(problem.velocity, x0, cond).x1 - exact).abs().max().item() for n in ns]
     orders = [math.log2(a / b) for a, b in zip(errors, errors[1:])]
     claimed = SOLVERS.get(name).order

@@ -17,6 +17,7 @@ from probeflow_eval.solvers._base import NonFiniteVelocityError, OptionInfo, Sol
 from probeflow_eval.solvers._registry import SOLVERS, list_solvers, make_solver, parse_spec, register_solver
 from probeflow_eval.solvers.ab2 import AB2Solver
 from probeflow_eval.solvers.dense_jump import DenseJumpSolver
+from probeflow_eval.solvers.dpmpp2m import DPMSolverPP2MSolver
 
 # Registration happens on import; one line per solver.
 from probeflow_eval.solvers.euler import EulerSolver
@@ -27,10 +28,12 @@ from probeflow_eval.solvers.probeflow import ProbeFlowSolver
 from probeflow_eval.solvers.rk4 import RK4Solver
 from probeflow_eval.solvers.rk45 import RK45Solver
 from probeflow_eval.solvers.schedule import ScheduleSolver
+from probeflow_eval.solvers.unipc import UniPCSolver
 
 __all__ = [
     "SOLVERS",
     "AB2Solver",
+    "DPMSolverPP2MSolver",
     "DenseJumpSolver",
     "EulerSolver",
     "HeunSolver",
@@ -44,6 +47,7 @@ __all__ = [
     "ScheduleSolver",
     "Solver",
     "SolverOutput",
+    "UniPCSolver",
     "Velocity",
     "list_solvers",
     "make_solver",

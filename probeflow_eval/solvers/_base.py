@@ -79,6 +79,9 @@ class Solver(abc.ABC):
     name: ClassVar[str] = ""
     #: global convergence order on smooth fields as its steps shrink (None: no such order, e.g. adaptive)
     order: ClassVar[int | None] = None
+    #: step counts from which ``order`` shows (the registry's order test halves the step from these): solvers whose
+    #: endpoint steps are long in their own variable (log-SNR multistep solvers) reach it later
+    order_steps: ClassVar[tuple[int, ...]] = (8, 16, 32)
 
     check_finite: bool = option(
         True, "raise if the actions are NaN/inf (one host sync at the end of a solve)", omit_default=True

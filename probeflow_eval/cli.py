@@ -22,8 +22,10 @@ app = typer.Typer(
 )
 
 
-#: Exit codes, the same for every command (README "Exit codes").
-EXIT_OK, EXIT_FAULT, EXIT_REFUSED = 0, 1, 2
+#: Exit codes, the same for every command (README "Exit codes"). EXIT_UNDECIDED: ``recommend`` finished, but its
+#: evidence cannot separate candidates, so it names no spec (its last line says so; a script's ``set -e`` stops
+#: there instead of passing that line on as a solver).
+EXIT_OK, EXIT_FAULT, EXIT_REFUSED, EXIT_UNDECIDED = 0, 1, 2, 3
 #: OSErrors that mean the user named a path that cannot be used (refused), not a machine fault mid-work.
 _BAD_PATH = {
     errno.ENOENT,
@@ -663,13 +665,15 @@ def recommend_command(
             err=True,
         )
         raise typer.Exit(EXIT_FAULT) from None
-    from probeflow_eval.recommend.report import evidence_table
+    from probeflow_eval.recommend.report import evidence_table, last_line
 
     typer.echo("\n" + evidence_table(decision) + "\n")
     if config.quick:
         typer.echo(f"{config.label()}: rerun without --quick for the evidence")
     typer.echo(f"{decision.reason}. Report: {out / 'report.md'}")
-    typer.echo(decision.spec)
+    typer.echo(last_line(decision))
+    if decision.spec is None:
+        raise typer.Exit(EXIT_UNDECIDED)
 
 
 def main() -> None:

@@ -219,6 +219,20 @@ def test_another_request_in_the_same_directory_is_refused(checkpoint, tmp_path):
 
 
 # ------------------------------------------------------------------ a real run, interrupted in every stage
+@pytest.fixture
+def tiny_is_evidence(monkeypatch):
+    """The tiny runs below (2-3 episodes per solver, an untrained policy) can never be evidence: the rule's
+    evidence checks (decide.EVIDENCE_CHECKS) would give no spec. These tests are about the pipeline's mechanics
+    (resume, what the command prints), so they run the objective's rule as if the evidence separated candidates;
+    tests/test_recommend_integrity.py covers the branch that gives no spec."""
+    import importlib
+
+    from probeflow_eval.registry import Registry
+
+    rule = importlib.import_module("probeflow_eval.recommend.decide")  # the package exports a function `decide`
+    monkeypatch.setattr(rule, "EVIDENCE_CHECKS", Registry("recommend evidence check"))
+
+
 STAGES = ["timing", "record", "screen", "confirm/reference", "confirm/euler_1", "confirm/screened"]
 
 
@@ -251,7 +265,9 @@ def interrupt_in(stage: str, monkeypatch) -> None:
     monkeypatch.setattr(RunDir, "append", append_then_stop)
 
 
-def test_recommend_resumes_after_ctrl_c_in_every_stage_to_the_uninterrupted_decision(checkpoint, tmp_path, monkeypatch):
+def test_recommend_resumes_after_ctrl_c_in_every_stage_to_the_uninterrupted_decision(
+    checkpoint, tmp_path, monkeypatch, tiny_is_evidence
+):
     config = tiny(checkpoint)
     whole = Recommendation(config, tmp_path / "whole", progress=False, say=lambda _: None).run()
     ran = sorted(p.relative_to(tmp_path / "whole").as_posix() for p in (tmp_path / "whole").glob("**/manifest.json"))
@@ -282,7 +298,7 @@ def test_recommend_resumes_after_ctrl_c_in_every_stage_to_the_uninterrupted_deci
     assert stages >= {"timing", "record", "screen", "confirm: reference", "confirm: search", "confirm: shortlist"}
 
 
-def test_the_command_prints_the_evidence_and_ends_with_the_spec(checkpoint, tmp_path):
+def test_the_command_prints_the_evidence_and_ends_with_the_spec(checkpoint, tmp_path, tiny_is_evidence):
     from typer.testing import CliRunner
 
     from probeflow_eval.cli import app

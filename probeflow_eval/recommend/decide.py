@@ -14,19 +14,30 @@ Objectives (``--match``, ``--nfe-budget B``, ``--ms-budget M``) each pick the ch
 - ``nfe`` / ``ms``: the candidates within the budget (mean NFE <= B, or mean total ms per chunk <= M); among
   them, eligible = not significantly below the most successful one; cost = NFE (or ms). When nothing fits the
   budget, the cheapest candidate measured is named, with that said (branch ``over_budget``).
+
+Before any objective, the evidence must be able to separate candidates (:data:`EVIDENCE_CHECKS`): when the
+reference solved none of its episodes (every candidate trivially reaches it), solved all of them under
+``match`` (a ceiling: the closed loop cannot show what fewer steps cost), or its Wilson 95 % interval is wider
+than :data:`MAX_CI_WIDTH`, no spec is given (branch ``uninformative``): the decision says why, and how many
+episodes per solver would make the evidence informative (:func:`episodes_needed`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable, Sequence
 
-from probeflow_eval.aggregate import Paired, SolverSummary, euler_steps, paired
+from probeflow_eval.aggregate import Paired, SolverSummary, euler_steps, mcnemar_exact, paired, wilson
 from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.registry import Registry
 
 ALPHA = 0.05
+#: The widest Wilson 95 % interval of the reference (50 points) that the rule still decides on: wider, the
+#: confirmation ran too few episodes to tell candidates apart, and no spec is given.
+MAX_CI_WIDTH = 0.5
+UNINFORMATIVE = "uninformative"  #: the branch that gives no spec
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,14 +84,15 @@ class Decision:
     objective: Objective
     reference: SolverSummary
     comparator: SolverSummary  #: E*, the cheapest fixed Euler reaching the reference
-    chosen: SolverSummary
-    branch: str  #: which branch of the rule decided (see DECIDERS and "over_budget")
+    chosen: SolverSummary | None  #: None on the ``uninformative`` branch: the evidence cannot name one
+    branch: str  #: which branch of the rule decided (see DECIDERS, "over_budget" and UNINFORMATIVE)
     rows: list[Row]
-    reason: str  #: one sentence: why ``chosen``
+    reason: str  #: one sentence: why ``chosen`` (or why none)
+    episodes_needed: int | None = None  #: uninformative: episodes per solver that would separate candidates
 
     @property
-    def spec(self) -> str:
-        return self.chosen.solver
+    def spec(self) -> str | None:
+        return self.chosen.solver if self.chosen is not None else None
 
 
 def reaches(s: SolverSummary, reference: SolverSummary) -> bool:
@@ -153,6 +165,91 @@ DECIDERS.register("nfe")(_within_budget)
 DECIDERS.register("ms")(_within_budget)
 
 
+@DECIDERS.register(UNINFORMATIVE)
+def _uninformative(
+    objective: Objective,
+    summaries: list[SolverSummary],
+    reference: SolverSummary,
+    best_euler: SolverSummary,
+    versus: Versus,
+) -> tuple[Verdicts, str]:
+    """What decides when an evidence check fails, for every objective: no candidate is eligible."""
+    return {s.solver: (False, "not decided: the evidence cannot separate candidates") for s in summaries}, UNINFORMATIVE
+
+
+# ------------------------------------------------------------------ can the evidence separate candidates?
+#: (objective, reference) -> why the confirmation episodes cannot separate candidates, in one sentence (None:
+#: they can). Every check runs, in name order, before the objective's decider; the first to object decides.
+EvidenceCheck = Callable[[Objective, SolverSummary], "str | None"]
+EVIDENCE_CHECKS: Registry[EvidenceCheck] = Registry("recommend evidence check")
+
+
+def min_discordant(alpha: float = ALPHA) -> int:
+    """The fewest discordant pairs, all one way, for which McNemar's exact test gives p < alpha (6 at 0.05)."""
+    return next(k for k in itertools.count(1) if mcnemar_exact(k, 0) < alpha)
+
+
+def _width(rate: float, n: int) -> float:
+    low, high = wilson(round(rate * n), n)
+    return high - low
+
+
+def episodes_needed(rate: float, bound: float = MAX_CI_WIDTH) -> int:
+    """Episodes per solver at which evidence at success ``rate`` separates candidates: the Wilson 95 % interval
+    at that rate is at most ``bound`` wide, and the fewest losses McNemar's exact test calls significant
+    (:func:`min_discordant`) are at most ``bound`` of the episodes.
+
+    >>> episodes_needed(0.5), episodes_needed(0.9), episodes_needed(0.5, bound=0.2)
+    (12, 12, 93)
+    """
+    n = math.ceil(min_discordant() / bound)
+    while _width(rate, n) > bound:
+        n += 1
+    return n
+
+
+@EVIDENCE_CHECKS.register("ceiling")
+def _ceiling(objective: Objective, reference: SolverSummary) -> str | None:
+    if objective.name != "match" or reference.success_mean < 1:
+        return None  # a budget compares candidates with the best within it, not with the reference
+    needed = episodes_needed(1.0)
+    more = f", at least {needed} episodes per solver" if needed > reference.episodes else ""
+    return (
+        f"{reference.label} solved all {reference.episodes} of its episodes, a ceiling: the closed loop cannot "
+        f"show what fewer steps cost; confirm on tasks (or --max-steps) where it sometimes fails{more}"
+    )
+
+
+@EVIDENCE_CHECKS.register("floor")
+def _floor(objective: Objective, reference: SolverSummary) -> str | None:
+    if reference.success_mean > 0:
+        return None
+    return (
+        f"{reference.label} solved none of its {reference.episodes} episodes, so every candidate trivially reaches "
+        "it, and more episodes cannot change that: check the policy, --max-steps and --protocol"
+    )
+
+
+@EVIDENCE_CHECKS.register("width")
+def _wide(objective: Objective, reference: SolverSummary) -> str | None:
+    low, high = reference.success_ci95
+    if not high - low > MAX_CI_WIDTH:
+        return None
+    rate = reference.success_mean
+    return (
+        f"{reference.label}'s 95% interval over its {reference.episodes} episodes ({percent(low)}-{percent(high)}%) "
+        f"is {100 * (high - low):.0f} points wide, over the {100 * MAX_CI_WIDTH:.0f} the rule decides on: run at "
+        f"least {episodes_needed(rate)} episodes per solver (tasks x confirmation seeds x --episodes), where the "
+        f"interval at {percent(rate)}% is narrower and a loss of {min_discordant()} episodes, the fewest McNemar's "
+        f"exact test calls significant at p < {ALPHA:g}, is at most {100 * MAX_CI_WIDTH:.0f} points"
+    )
+
+
+def uninformative(objective: Objective, reference: SolverSummary) -> str | None:
+    """Why the evidence cannot separate candidates (the first check to object), or None."""
+    return next((why for _, check in EVIDENCE_CHECKS.items() if (why := check(objective, reference))), None)
+
+
 def decide(
     objective: Objective,
     summaries: Sequence[SolverSummary],
@@ -176,12 +273,11 @@ def decide(
             cache[(a.solver, b.solver)] = paired(records, a.solver, b.solver)
         return cache[(a.solver, b.solver)]
 
-    verdicts, branch = DECIDERS.get(objective.name)(objective, summaries, reference, best_euler, versus)
+    why_not = uninformative(objective, reference)
+    decider = DECIDERS.get(UNINFORMATIVE if why_not else objective.name)
+    verdicts, branch = decider(objective, summaries, reference, best_euler, versus)
     eligible = [s for s in summaries if verdicts[s.solver][0]]
-    if branch == "over_budget":
-        chosen = min(summaries, key=lambda s: (objective.cost(s), -s.success_mean))
-    else:
-        chosen = cheapest(objective, eligible, versus)
+    chosen = _choose(objective, branch, summaries, eligible, versus)
     roles = roles or {}
     rows = [
         Row(
@@ -194,6 +290,10 @@ def decide(
         )
         for s in summaries
     ]
+    if chosen is None:
+        needed = episodes_needed(reference.success_mean) if reference.success_mean > 0 else 0
+        more = needed if needed > reference.episodes else None  # None: more episodes alone would not help
+        return Decision(objective, reference, best_euler, None, branch, rows, str(why_not), more)
     reason = _reason(objective, branch, chosen, eligible, reference)
     tied = [s.label for s in eligible if s is not chosen and abs(objective.cost(s) - objective.cost(chosen)) < 1e-9]
     if tied and branch != "over_budget":
@@ -202,6 +302,16 @@ def decide(
         else:
             reason += f"; the most successful of those tied at that cost ({', '.join(tied)})"
     return Decision(objective, reference, best_euler, chosen, branch, rows, reason)
+
+
+def _choose(
+    objective: Objective, branch: str, summaries: list[SolverSummary], eligible: list[SolverSummary], versus: Versus
+) -> SolverSummary | None:
+    if branch == UNINFORMATIVE:
+        return None
+    if branch == "over_budget":
+        return min(summaries, key=lambda s: (objective.cost(s), -s.success_mean))
+    return cheapest(objective, eligible, versus)
 
 
 def significantly_above(p: Paired | None, alpha: float = ALPHA) -> bool:

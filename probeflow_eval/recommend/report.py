@@ -1,6 +1,7 @@
 """The story of one ``recommend`` output directory, as markdown (``report markdown OUT``): the request and its
 command, each stage's wall time, the offline screen (plot and shortlist), the closed-loop evidence table, the
-decision and why, and as the last line the spec to use."""
+decision and why, and as the last line the spec to use (or, where the evidence cannot separate candidates, a
+line that says there is none)."""
 
 from __future__ import annotations
 
@@ -26,9 +27,10 @@ def decision_to_json(d: Decision) -> dict[str, Any]:
         "branch": d.branch,
         "reference": d.reference.solver,
         "comparator": d.comparator.solver,
-        "chosen": d.chosen.solver,
-        "chosen_label": d.chosen.label,
+        "chosen": d.spec,  # null on the uninformative branch: no spec
+        "chosen_label": d.chosen.label if d.chosen is not None else None,
         "reason": d.reason,
+        "episodes_needed": d.episodes_needed,
         "rows": [
             {
                 "solver": r.summary.solver,
@@ -65,7 +67,7 @@ def _row(r: Row, d: Decision) -> str:
     s, p = r.summary, r.versus_comparator
     low, high = s.success_ci95
     versus = f"{100 * p.difference:+.1f} | {p.a_only} / {p.b_only} | {p.p_value:.3g}" if p else "(E*) | |"
-    mark = "**chosen**" if s.solver == d.chosen.solver else ("yes" if r.eligible else "no")
+    mark = "**chosen**" if s.solver == d.spec else ("yes" if r.eligible else "no")
     return (
         f"| `{s.label}` | {ROLE_TEXT.get(r.role, r.role)} | {s.nfe:.2f} | {s.total_ms:.2f} | {percent(s.success_mean)} "
         f"| {percent(low)}–{percent(high)} | {versus} | {mark}: {r.why} |"
@@ -165,9 +167,19 @@ def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
         f'Rule ({d.branch}): see the README, "Which solver for my policy". {d.reason}.',
         "",
         *([f"{config.label()}: rerun without --quick for the evidence.", ""] if config.quick else []),
-        f"`{d.chosen.solver}`",
+        last_line(d, markdown=True),
     ]
     return "\n".join(lines) + "\n"
+
+
+def last_line(d: Decision, *, markdown: bool = False) -> str:
+    """The command's (and the report's) last line: the spec to use, or on the uninformative branch a line that
+    no solver parser takes for one."""
+    if d.spec is not None:
+        return f"`{d.spec}`" if markdown else d.spec
+    more = f"; rerun with at least {d.episodes_needed} episodes per solver" if d.episodes_needed else ""
+    text = f"no spec: the evidence cannot separate candidates{more}"
+    return f"**{text}**" if markdown else text
 
 
 def _e_star_steps(out: Path) -> int:

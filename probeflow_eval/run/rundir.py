@@ -247,6 +247,8 @@ class RunDir:
     def open(cls, path: str | Path, config: RunConfig) -> RunDir:
         """Create ``path`` for ``config`` or reopen it to resume; refuse a different config or a live writer."""
         path = Path(path)
+        if (path / "recommend.json").exists():  # recommend's stages are run directories below it, never at its top
+            raise ValueError(f"{path} is a recommend output directory (recommend.json); pass another --out")
         try:
             make_dir(path)
             _refuse_linked_members(path)
@@ -317,21 +319,32 @@ def _lock(path: Path, fd: int) -> None:
     os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
 
 
-def _check_or_write_manifest(path: Path, config: RunConfig) -> None:
+def check_run(path: Path, config: RunConfig, pin: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Read only: the manifest of the run directory ``path``; ValueError unless it holds a run of ``config`` (the
+    same identity: suite, tasks, seeds, solvers, protocol, ...) made with the checkpoint ``config.policy`` names
+    now, unchanged since (``pin``: that checkpoint's :func:`~probeflow_eval.policies.pin_policy`, if known).
+    What resuming a run checks, for commands that read a finished run back instead of resuming it."""
     from probeflow_eval.policies import check_pin, pin_policy
+
+    stored = read_manifest(path)
+    old = canonical_identity(stored["config"])
+    new = config.identity()
+    if old != new:
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        raise ValueError(
+            f"{path} holds a run with a different config (differs in: {', '.join(diff)}); use another --out"
+        )
+    if "policy_pin" in stored:
+        check_pin(stored["policy_pin"], now=pin or pin_policy(config.policy), what=f"the run in {path}")
+    return stored
+
+
+def _check_or_write_manifest(path: Path, config: RunConfig) -> None:
+    from probeflow_eval.policies import pin_policy
 
     pin = pin_policy(config.policy)
     if (path / MANIFEST).exists():
-        stored = read_manifest(path)
-        old = canonical_identity(stored["config"])
-        new = config.identity()
-        if old != new:
-            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            raise ValueError(
-                f"{path} holds a run with a different config (differs in: {', '.join(diff)}); use another --out"
-            )
-        if "policy_pin" in stored:
-            check_pin(stored["policy_pin"], now=pin, what=f"the run in {path}")
+        check_run(path, config, pin)
         return
     manifest = {
         "format": FORMAT,

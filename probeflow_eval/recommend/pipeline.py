@@ -14,22 +14,37 @@
 Every closed-loop stage is a run directory written by :func:`probeflow_eval.run.evaluate`, so Ctrl-C keeps what
 finished and rerunning the same command picks up where it stopped; the JSON stages are written atomically once
 complete. ``stages.json`` adds up each stage's wall time over every command that worked on it.
+
+A resume trusts nothing it finds: every stage directory, finished or not, is checked as ``run`` checks one it
+resumes (:func:`probeflow_eval.run.rundir.check_run`: the same config and protocol, and the checkpoint of its
+pin unchanged and the one ``--policy`` names), read only when finished; every JSON stage is read against its
+schema before any work (:func:`~probeflow_eval.recommend.evidence.read_stage`: a damaged one is named, with
+what to do); and ``--out`` must be new, empty or a recommend directory.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import probeflow_eval.recommend.screen as screening
-from probeflow_eval._io import check_output_dir, make_dir, refuse_link
+from probeflow_eval._io import OutputError, check_output_dir, make_dir, refuse_link
 from probeflow_eval._json import dumps, write_atomic
 from probeflow_eval.recommend.config import RecommendConfig
 from probeflow_eval.recommend.decide import Decision, decide, ladder_search
-from probeflow_eval.recommend.evidence import DECISION, REQUEST, SCREEN, SHORTLIST, STAGES, evidence
+from probeflow_eval.recommend.evidence import (
+    DECISION,
+    REQUEST,
+    SCREEN,
+    SHORTLIST,
+    STAGE_FILES,
+    STAGES,
+    TIMING_SUMMARY,
+    evidence,
+    read_stage,
+)
 from probeflow_eval.recommend.report import decision_to_json, write_report
 
 Say = Callable[[str], None]
@@ -56,25 +71,23 @@ class Recommendation:
         self, config: RecommendConfig, out: Path, *, workers: int = 1, progress: bool = True, say: Say = print
     ) -> None:
         self.config, self.out, self.workers, self.progress, self.say = config, Path(out), workers, progress, say
+        self._pin: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ the request
     def open(self) -> None:
-        """Make ``out`` and store the request; a directory holding another request is refused (use another --out)."""
+        """Make ``out`` and store the request; a directory holding another request, another kind of output or a
+        damaged stage file is refused (nothing is written then)."""
         check_output_dir(self.out)
-        make_dir(self.out)
+        refuse_other_kinds(self.out)
         path = refuse_link(self.out / REQUEST)
         request = {"version": 1, "config": self.config.to_json()}
-        if path.exists():
-            try:
-                stored = json.loads(path.read_text())
-            except (OSError, ValueError) as err:
-                raise ValueError(
-                    f"{path} is not a readable recommendation request ({err}); use another --out"
-                ) from None
-            if stored.get("config") != request["config"]:
-                changed = sorted(
-                    k for k in request["config"] if stored.get("config", {}).get(k) != request["config"][k]
-                )
+        stored = read_stage(self.out, REQUEST)
+        for name in STAGE_FILES:  # every JSON stage is read before any work, so damage never costs a stage's work
+            read_stage(self.out, name)
+        make_dir(self.out)
+        if stored is not None:
+            if stored["config"] != request["config"]:
+                changed = sorted(k for k in request["config"] if stored["config"].get(k) != request["config"][k])
                 raise ValueError(
                     f"{self.out} holds a recommendation with other settings ({', '.join(changed)} differ); "
                     f"resume it with its own command ({REQUEST}), or use another --out"
@@ -87,10 +100,9 @@ class Recommendation:
         try:
             return fn()
         finally:
-            path = self.out / STAGES
-            times = json.loads(path.read_text()) if path.is_file() else {}
+            times = read_stage(self.out, STAGES) or {}
             times[stage] = times.get(stage, 0.0) + time.perf_counter() - started
-            write_atomic(path, dumps(times, indent=2) + "\n")
+            write_atomic(self.out / STAGES, dumps(times, indent=2) + "\n")
 
     # ------------------------------------------------------------------ closed loop
     def closed_loop(
@@ -100,10 +112,13 @@ class Recommendation:
         in stages.json (default: ``name``)."""
         from probeflow_eval.aggregate import summarize
         from probeflow_eval.run import evaluate, read_run
+        from probeflow_eval.run.rundir import MANIFEST, check_run
         from probeflow_eval.run.runner import work_remains
 
         run_config = self.config.run_config(solvers, seeds, **overrides)
         out = self.out / name
+        if (out / MANIFEST).exists():  # finished or not, a stage is the run it claims to be, on this checkpoint
+            check_run(out, run_config, self.pin)
         if not work_remains(run_config, out):
             records = read_run(out)[1]
             return summarize(records, order=run_config.specs)
@@ -130,7 +145,7 @@ class Recommendation:
         records = read_run(self.out / "timing")[1]
         mean = {k: float(np.mean([getattr(r, k) for r in records])) for k in ("wall_s", "chunks", "nfe")}
         ms = {k: float(np.mean([getattr(r, k) for r in records])) for k in ("encoder_ms", "solver_ms", "total_ms")}
-        summary = json.loads((self.out / "timing" / "summary.json").read_text()).get("throughput") or {}
+        summary = (read_stage(self.out, TIMING_SUMMARY) or {}).get("throughput") or {}
         startup = max((summary.get("wall_s") or 0.0) - sum(r.wall_s for r in records), 0.0)
         policy_s = mean["chunks"] * ms["total_ms"] / 1e3
         return {
@@ -205,8 +220,9 @@ class Recommendation:
 
     def screen(self) -> dict[str, Any]:
         path = self.out / SCREEN
-        if path.is_file():
-            return json.loads(path.read_text())
+        stored = read_stage(self.out, SCREEN)
+        if stored is not None:
+            return dict(stored)
         c = self.config
         fit, test = list(c.calibration_seeds[:1]), list(c.calibration_seeds[1:] or c.calibration_seeds[:1])
         self.say(f"[screen] replaying the chunks of seeds {_seeds(fit)} under every family, offline")
@@ -218,11 +234,12 @@ class Recommendation:
                 if interrupt.signum is not None:
                     raise StageInterrupted(interrupt.signum, "screen")
 
-            result = self._timed(
-                "screen", lambda: screening.screen(self.out / "record", fit, test, check, self.progress)
-            )
-        write_atomic(path, dumps(result, indent=2) + "\n")
-        return result
+            def run() -> dict[str, Any]:
+                result = screening.screen(self.out / "record", fit, test, check, self.progress)
+                write_atomic(path, dumps(result, indent=2) + "\n")  # before _timed reads stages.json
+                return result
+
+            return dict(self._timed("screen", run))
 
     def search(self, reference: Any) -> int:
         """E*'s step count: the ladder search, one closed-loop run directory per rung tried."""
@@ -256,8 +273,9 @@ class Recommendation:
 
     def shortlist(self, screened: dict[str, Any], best: int, timing: dict[str, float]) -> list[screening.Pick]:
         path = self.out / SHORTLIST
-        if path.is_file():
-            return [screening.pick_from_json(p) for p in json.loads(path.read_text())["picks"]]
+        stored = read_stage(self.out, SHORTLIST)
+        if stored is not None:
+            return [screening.pick_from_json(p) for p in stored["picks"]]
         c = self.config
         budget = self.nfe_budget(timing)
         picks = screening.shortlist(screened, best or 50, budget, c.max_candidates)
@@ -294,6 +312,37 @@ class Recommendation:
 
     def evidence(self) -> tuple[list[Any], list[Any], dict[str, str]]:
         return evidence(self.out)
+
+    @property
+    def pin(self) -> dict[str, Any]:
+        """The checkpoint ``--policy`` names now (hashed once per command), which every stage must hold."""
+        if self._pin is None:
+            from probeflow_eval.policies import pin_policy
+
+            self._pin = pin_policy(self.config.policy)
+        return self._pin
+
+
+def refuse_other_kinds(out: Path) -> None:
+    """OutputError unless ``out`` is new, empty or a recommend directory: never write stages among the files of a
+    run directory or anything else (names starting with "." are not counted: editors' and our own temp files)."""
+    from probeflow_eval.run.rundir import MEMBERS
+
+    if not out.is_dir():
+        return
+    members = [name for name in MEMBERS if (out / name).exists() or (out / name).is_symlink()]
+    if members:
+        raise OutputError(
+            f"{out} is a run directory (it holds {', '.join(members)}); recommend writes its stages into a "
+            "directory of its own: pass another --out"
+        )
+    held = sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir() if not p.name.startswith("."))
+    if held and REQUEST not in held:
+        shown = ", ".join(held[:5]) + (f" and {len(held) - 5} more" if len(held) > 5 else "")
+        raise OutputError(
+            f"{out} is not empty and is not a recommend output directory (no {REQUEST}; it holds {shown}): "
+            "pass a new or empty --out"
+        )
 
 
 def _seeds(seeds: tuple[int, ...]) -> str:

@@ -6,14 +6,13 @@ line that says there is none)."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 from probeflow_eval._io import make_dir, write_together
 from probeflow_eval.recommend.decide import Decision, Row, decide, percent
-from probeflow_eval.recommend.evidence import config_of, evidence, read_request
+from probeflow_eval.recommend.evidence import SCREEN, SHORTLIST, STAGES, config_of, evidence, read_request, read_stage
 
 ROLE_TEXT = {"reference": "reference", "euler": "fixed Euler (search rung)", "screened": "screened offline"}
 
@@ -75,8 +74,7 @@ def _row(r: Row, d: Decision) -> str:
 
 
 def _stage_lines(out: Path) -> list[str]:
-    path = out / "stages.json"
-    times = json.loads(path.read_text()) if path.is_file() else {}
+    times = read_stage(out, STAGES) or {}
     if not times:
         return []
     order = ["timing", "record", "screen", "confirm: reference", "confirm: search", "confirm: shortlist"]
@@ -110,10 +108,9 @@ def _at_target_lines(screen: dict[str, Any], euler_steps: int) -> list[str]:
 
 
 def _shortlist_lines(out: Path) -> list[str]:
-    path = out / "shortlist.json"
-    if not path.is_file():
+    data = read_stage(out, SHORTLIST)
+    if data is None:
         return []
-    data = json.loads(path.read_text())
     lines = [
         "| Screened setting | family | why | fit NFE | fit error | held-out NFE | held-out error |",
         "|---|---|---|---:|---:|---:|---:|",
@@ -131,7 +128,7 @@ def _shortlist_lines(out: Path) -> list[str]:
 
 def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
     request = read_request(out)["config"]
-    screen = json.loads((out / "screen.json").read_text())
+    screen = _screen(out)
     config = config_of(read_request(out))
     title = "QUICK smoke answer: which" if request["quick"] else "Which"
     d = _decision_of(out)
@@ -183,8 +180,14 @@ def last_line(d: Decision, *, markdown: bool = False) -> str:
 
 
 def _e_star_steps(out: Path) -> int:
-    path = out / "shortlist.json"
-    return int(json.loads(path.read_text()).get("euler_steps") or 0) if path.is_file() else 0
+    return int((read_stage(out, SHORTLIST) or {}).get("euler_steps") or 0)
+
+
+def _screen(out: Path) -> dict[str, Any]:
+    screen = read_stage(out, SCREEN)
+    if screen is None:
+        raise ValueError(f"{out} holds no {SCREEN} yet: resume the recommendation (its command is in recommend.json)")
+    return dict(screen)
 
 
 def _held_out(screen: dict[str, Any]) -> str:
@@ -254,8 +257,6 @@ def _plot_png(out: Path) -> bytes | None:
         return None
     from probeflow_eval.report import png_bytes
 
-    screen = json.loads((out / "screen.json").read_text())
-    shortlist = (
-        json.loads((out / "shortlist.json").read_text()) if (out / "shortlist.json").is_file() else {"picks": []}
-    )
+    screen = _screen(out)
+    shortlist = read_stage(out, SHORTLIST) or {"picks": []}
     return png_bytes(offline_plot(plt, screen, [p["fit"]["spec"] for p in shortlist["picks"]], _e_star_steps(out)))

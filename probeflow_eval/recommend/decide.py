@@ -174,7 +174,7 @@ def _uninformative(
     versus: Versus,
 ) -> tuple[Verdicts, str]:
     """What decides when an evidence check fails, for every objective: no candidate is eligible."""
-    return {s.solver: (False, "not decided: the evidence cannot separate candidates") for s in summaries}, UNINFORMATIVE
+    return {s.solver: (False, "the evidence cannot separate candidates") for s in summaries}, UNINFORMATIVE
 
 
 # ------------------------------------------------------------------ can the evidence separate candidates?

@@ -624,13 +624,15 @@ def recommend_command(
     quick: bool = typer.Option(
         False,
         "--quick",
-        help="a smoke answer in minutes: 2 tasks x 3 episodes, one calibration and one confirmation seed",
+        help="a smoke answer in minutes: 2 tasks x 3 episodes, one calibration and one confirmation seed (6 "
+        "episodes per solver are rarely evidence: it usually ends with no spec, exit 3)",
     ),
     workers: int = _WORKERS,
     out: Path = typer.Option(Path("runs/recommend"), "--out", help="output directory (rerunning resumes it)"),
 ) -> None:
     """Which solver for my policy: record chunks, screen every family offline, confirm closed loop on fresh seeds
-    against the cheapest fixed Euler, decide; the last line is the spec to use."""
+    against the cheapest fixed Euler, decide; the last line is the spec to use, or, when the evidence cannot
+    separate candidates, a line starting "no spec:" (exit 3)."""
     from probeflow_eval.recommend import Recommendation, RecommendConfig, StageInterrupted
     from probeflow_eval.run import RunErrors, RunInterrupted, make_backend
 

@@ -1,18 +1,18 @@
 """The story of one ``recommend`` output directory, as markdown (``report markdown OUT``): the request and its
 command, each stage's wall time, the offline screen (plot and shortlist), the closed-loop evidence table, the
-decision and why, and as the last line the spec to use."""
+decision and why, and as the last line the spec to use (or, where the evidence cannot separate candidates, a
+line that says there is none)."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 from probeflow_eval._io import make_dir, write_together
 from probeflow_eval.recommend.decide import Decision, Row, decide, percent
-from probeflow_eval.recommend.evidence import config_of, evidence, read_request
+from probeflow_eval.recommend.evidence import SCREEN, SHORTLIST, STAGES, config_of, evidence, read_request, read_stage
 
 ROLE_TEXT = {"reference": "reference", "euler": "fixed Euler (search rung)", "screened": "screened offline"}
 
@@ -26,9 +26,10 @@ def decision_to_json(d: Decision) -> dict[str, Any]:
         "branch": d.branch,
         "reference": d.reference.solver,
         "comparator": d.comparator.solver,
-        "chosen": d.chosen.solver,
-        "chosen_label": d.chosen.label,
+        "chosen": d.spec,  # null on the uninformative branch: no spec
+        "chosen_label": d.chosen.label if d.chosen is not None else None,
         "reason": d.reason,
+        "episodes_needed": d.episodes_needed,
         "rows": [
             {
                 "solver": r.summary.solver,
@@ -65,7 +66,7 @@ def _row(r: Row, d: Decision) -> str:
     s, p = r.summary, r.versus_comparator
     low, high = s.success_ci95
     versus = f"{100 * p.difference:+.1f} | {p.a_only} / {p.b_only} | {p.p_value:.3g}" if p else "(E*) | |"
-    mark = "**chosen**" if s.solver == d.chosen.solver else ("yes" if r.eligible else "no")
+    mark = "**chosen**" if s.solver == d.spec else ("yes" if r.eligible else "no")
     return (
         f"| `{s.label}` | {ROLE_TEXT.get(r.role, r.role)} | {s.nfe:.2f} | {s.total_ms:.2f} | {percent(s.success_mean)} "
         f"| {percent(low)}–{percent(high)} | {versus} | {mark}: {r.why} |"
@@ -73,8 +74,7 @@ def _row(r: Row, d: Decision) -> str:
 
 
 def _stage_lines(out: Path) -> list[str]:
-    path = out / "stages.json"
-    times = json.loads(path.read_text()) if path.is_file() else {}
+    times = read_stage(out, STAGES) or {}
     if not times:
         return []
     order = ["timing", "record", "screen", "confirm: reference", "confirm: search", "confirm: shortlist"]
@@ -108,10 +108,9 @@ def _at_target_lines(screen: dict[str, Any], euler_steps: int) -> list[str]:
 
 
 def _shortlist_lines(out: Path) -> list[str]:
-    path = out / "shortlist.json"
-    if not path.is_file():
+    data = read_stage(out, SHORTLIST)
+    if data is None:
         return []
-    data = json.loads(path.read_text())
     lines = [
         "| Screened setting | family | why | fit NFE | fit error | held-out NFE | held-out error |",
         "|---|---|---|---:|---:|---:|---:|",
@@ -129,7 +128,7 @@ def _shortlist_lines(out: Path) -> list[str]:
 
 def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
     request = read_request(out)["config"]
-    screen = json.loads((out / "screen.json").read_text())
+    screen = _screen(out)
     config = config_of(read_request(out))
     title = "QUICK smoke answer: which" if request["quick"] else "Which"
     d = _decision_of(out)
@@ -165,14 +164,30 @@ def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
         f'Rule ({d.branch}): see the README, "Which solver for my policy". {d.reason}.',
         "",
         *([f"{config.label()}: rerun without --quick for the evidence.", ""] if config.quick else []),
-        f"`{d.chosen.solver}`",
+        last_line(d, markdown=True),
     ]
     return "\n".join(lines) + "\n"
 
 
+def last_line(d: Decision, *, markdown: bool = False) -> str:
+    """The command's (and the report's) last line: the spec to use, or on the uninformative branch a line that
+    no solver parser takes for one."""
+    if d.spec is not None:
+        return f"`{d.spec}`" if markdown else d.spec
+    more = f"; rerun with at least {d.episodes_needed} episodes per solver" if d.episodes_needed else ""
+    text = f"no spec: the evidence cannot separate candidates{more}"
+    return f"**{text}**" if markdown else text
+
+
 def _e_star_steps(out: Path) -> int:
-    path = out / "shortlist.json"
-    return int(json.loads(path.read_text()).get("euler_steps") or 0) if path.is_file() else 0
+    return int((read_stage(out, SHORTLIST) or {}).get("euler_steps") or 0)
+
+
+def _screen(out: Path) -> dict[str, Any]:
+    screen = read_stage(out, SCREEN)
+    if screen is None:
+        raise ValueError(f"{out} holds no {SCREEN} yet: resume the recommendation (its command is in recommend.json)")
+    return dict(screen)
 
 
 def _held_out(screen: dict[str, Any]) -> str:
@@ -242,8 +257,6 @@ def _plot_png(out: Path) -> bytes | None:
         return None
     from probeflow_eval.report import png_bytes
 
-    screen = json.loads((out / "screen.json").read_text())
-    shortlist = (
-        json.loads((out / "shortlist.json").read_text()) if (out / "shortlist.json").is_file() else {"picks": []}
-    )
+    screen = _screen(out)
+    shortlist = read_stage(out, SHORTLIST) or {"picks": []}
     return png_bytes(offline_plot(plt, screen, [p["fit"]["spec"] for p in shortlist["picks"]], _e_star_steps(out)))

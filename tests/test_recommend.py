@@ -342,6 +342,7 @@ def _committed_recommendations():
             yield pytest.param(md, root / found.group(1), id=md.name)
 
 
+@pytest.mark.system
 @pytest.mark.parametrize("report,run", list(_committed_recommendations()))
 def test_committed_recommendations_rebuild_to_the_same_evidence_and_spec(report, run, tmp_path):
     """Each committed recommendation, rebuilt from its output directory: the same tables and the same last line

@@ -20,21 +20,20 @@ import collections
 import dataclasses
 import hashlib
 import json
-import os
 import pickle
 import queue
 import re
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from probeflow_eval._io import OutputError, check_output_dir, make_dir, refuse_link, write_text
-from probeflow_eval._process import die_with_parent, listen
+from probeflow_eval._process import WorkerSlot, die_with_parent, listen, reap, worker_signals
 from probeflow_eval._progress import progress_bar
 from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
 from probeflow_eval.experts import EXPERT_STYLES, make_expert
@@ -45,7 +44,6 @@ DEMO_SEED_BASE = 100_000
 JOURNAL, JOURNAL_FORMAT = "collect.json", "probeflow-collect/1"
 #: Seconds a stopping worker gets to cancel its task and exit before it is killed.
 STOP_GRACE_S = 5.0
-_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -463,33 +461,19 @@ def _collect_in_workers(
         _stop(slots, record)
 
 
-class _Slot:
+class _Slot(WorkerSlot):
     """One worker process, its pipe, and the task it is collecting (None: idle)."""
 
     def __init__(self, ctx: Any, config: CollectConfig, out: Path) -> None:
-        self.conn, child = ctx.Pipe(duplex=True)
-        self.process = ctx.Process(target=_serve, args=(child, config, out, os.getpid()), daemon=True)
-        # blocked while it starts, so a Ctrl-C to the group cannot kill it mid-import; it unblocks them itself
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
-        try:
-            self.process.start()
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
-        child.close()  # only the worker holds that end now, so its death is our end-of-file and ours is its
+        super().__init__(ctx, _serve, config, out)
         self.task: str | None = None
 
     def give(self, task: str) -> None:
         self.task = task
         self.conn.send(("task", task))
 
-    def tell(self, *msg: Any) -> None:
-        try:
-            self.conn.send(msg)
-        except OSError:
-            pass  # already gone
 
-
-def _pump(slots: list[_Slot], timeout: float, errors: bool = True) -> list[tuple[str, dict]]:
+def _pump(slots: Sequence[WorkerSlot], timeout: float, errors: bool = True) -> list[tuple[str, dict]]:
     """The tasks the workers finished, waiting up to ``timeout`` for a message; a worker's error is raised here
     (unless not ``errors``: while stopping, a task that fails is just not kept)."""
     from multiprocessing.connection import wait
@@ -515,15 +499,12 @@ def _stop(slots: list[_Slot], record: Callable[[str, dict], None]) -> None:
     """Tell every worker to stop (cancelling its task, if any), keep tasks finished meanwhile, kill what lingers."""
     for slot in slots:
         slot.tell("stop")
-    deadline = time.monotonic() + STOP_GRACE_S
-    while any(s.process.is_alive() for s in slots) and time.monotonic() < deadline:
-        for task, result in _pump(slots, timeout=0.05, errors=False):
+
+    def keep(some: Sequence[WorkerSlot], timeout: float) -> None:
+        for task, result in _pump(some, timeout, errors=False):
             record(task, result)
-    for slot in slots:
-        if slot.process.is_alive():
-            slot.process.kill()
-        slot.process.join()
-        slot.conn.close()
+
+    reap(slots, keep, STOP_GRACE_S)
 
 
 def _pickle_error(err: BaseException) -> tuple[bytes | None, str]:
@@ -547,9 +528,7 @@ def _serve(conn: Any, config: CollectConfig, out: Path, parent: int) -> None:
     "stop" cancels the task in flight at its next env step; the parent's death ends this process at once.
     """
     stop = threading.Event()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the whole group: the parent decides
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())  # a SIGTERM to the group: cancel, never stop mid-write
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)  # the parent blocked them while starting this process
+    worker_signals(stop)  # Ctrl-C: the parent decides; SIGTERM to the group: cancel, never stop mid-write
     die_with_parent(parent)
     inbox: queue.Queue = queue.Queue()
     threading.Thread(target=listen, args=(conn, inbox, stop, ("stop",)), daemon=True, name="parent-watch").start()

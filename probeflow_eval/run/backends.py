@@ -13,13 +13,12 @@ is stopping.
 from __future__ import annotations
 
 import collections
-import os
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
+from probeflow_eval._process import WorkerSlot, reap
 from probeflow_eval.records import RecordKey
 from probeflow_eval.registry import Registry
 from probeflow_eval.run.config import RunConfig
@@ -90,26 +89,17 @@ class SerialBackend:
             worker.close()
 
 
-class _Slot:
+class _Slot(WorkerSlot):
     """One worker process, its pipe, and the unit it is running (None: idle)."""
 
     def __init__(self, ctx: Any, config: RunConfig, run_dir: Path | None) -> None:
-        self.conn, child = ctx.Pipe(duplex=True)
-        self.process = ctx.Process(target=serve, args=(child, config, run_dir, os.getpid()), daemon=True)
-        self.process.start()
-        child.close()  # only the worker holds that end now, so its death is our end-of-file and ours is its
+        super().__init__(ctx, serve, config, run_dir)
         self.unit: Unit | None = None
         self.error: str | None = None
 
     def give(self, unit: Unit, done: set[RecordKey], config: RunConfig) -> None:
-        self.unit = unit
-        self.conn.send(("unit", unit, frozenset(k for k in unit.keys(config) if k in done)))
-
-    def tell(self, *msg: Any) -> None:
-        try:
-            self.conn.send(msg)
-        except OSError:
-            pass  # already gone
+        self.unit = unit  # kept if the send fails: the worker is gone, and its unit is retried as for any death
+        self.tell("unit", unit, frozenset(k for k in unit.keys(config) if k in done))
 
 
 class ProcessBackend:
@@ -125,15 +115,19 @@ class ProcessBackend:
             return SerialBackend(self.run_dir).run(config, units, done, emit, interrupt)
         ctx = mp.get_context("spawn")
         todo = collections.deque(units)
-        slots = [_Slot(ctx, config, self.run_dir) for _ in range(min(self.workers, len(units)))]
+        slots: list[_Slot] = []
         interrupt.on_hard_stop(lambda: [s.process.kill() for s in slots])
         attempts: collections.Counter[Unit] = collections.Counter()
         try:
+            while len(slots) < min(self.workers, len(units)):
+                slots.append(_Slot(ctx, config, self.run_dir))
             while not interrupt.is_set() and (todo or any(s.unit for s in slots)):
                 for slot in slots:
                     if slot.unit is None and todo:
                         slot.give(todo.popleft(), done, config)
                 self._pump(slots, emit)
+                if interrupt.is_set():  # stopping: a worker that died now is not retried, nor its unit recorded
+                    break
                 for slot in [s for s in slots if not s.process.is_alive()]:
                     slots.remove(slot)
                     if self._retry(config, slot, todo, attempts, done, emit) and len(slots) < self.workers:
@@ -195,12 +189,4 @@ class ProcessBackend:
         """Tell every worker to stop (cancel) or exit (done), keep their last records, kill what lingers."""
         for slot in slots:
             slot.tell("stop") if interrupt.is_set() else slot.tell("exit")
-        deadline = time.monotonic() + STOP_GRACE_S
-        while any(s.process.is_alive() for s in slots) and time.monotonic() < deadline:
-            self._pump(slots, emit, timeout=0.05)
-        for slot in slots:
-            self._pump([slot], emit, timeout=0)
-            if slot.process.is_alive():
-                slot.process.kill()
-            slot.process.join()
-            slot.conn.close()
+        reap(slots, lambda some, timeout: self._pump(some, emit, timeout), STOP_GRACE_S)

@@ -11,14 +11,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import queue
-import signal
 import sys
 import threading
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._process import die_with_parent, listen
+from probeflow_eval._process import die_with_parent, listen, worker_signals
 from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig
 
@@ -208,12 +207,12 @@ def serve(conn: Any, config: RunConfig, run_dir: Path | None, parent: int) -> No
 
     Messages out: ("record", EpisodeRecord) | ("unit_done", Unit) | ("error", text).
     """
-    from probeflow_eval.run.episode import EpisodeCancelled
+    from probeflow_eval.errors import Cancelled
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the whole group: the parent decides
+    stop = threading.Event()
+    worker_signals(stop)  # Ctrl-C: the parent decides; SIGTERM to the group: cancel, never stop mid-write
     die_with_parent(parent)
     inbox: queue.Queue = queue.Queue()
-    stop = threading.Event()
     threading.Thread(target=listen, args=(conn, inbox, stop, ("exit",)), daemon=True, name="parent-watch").start()
     try:
         worker = Worker(config, run_dir)
@@ -222,7 +221,7 @@ def serve(conn: Any, config: RunConfig, run_dir: Path | None, parent: int) -> No
             worker.run(unit, done, lambda rec: conn.send(("record", rec)), stop.is_set)
             conn.send(("unit_done", unit))
         worker.close()
-    except EpisodeCancelled:
+    except Cancelled:
         pass
     except Exception as err:  # noqa: BLE001 - reported to the parent, which retries the unit once
         conn.send(("error", f"{type(err).__name__}: {err}"))

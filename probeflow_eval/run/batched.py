@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from probeflow_eval.errors import PolicyFailure, SimulationDiverged
+from probeflow_eval.errors import Cancelled, PolicyFailure, SimulationDiverged
 from probeflow_eval.records import EpisodeRecord
 from probeflow_eval.run.episode import EpisodeCancelled, Tally, episode_seed, record_of
 
@@ -63,12 +63,14 @@ class BatchedUnit:
     ) -> None:
         self.worker, self.task, self.seed, self.solver, self.batch = worker, task, seed, solver, batch
         self.policy, self.should_stop = worker.policy, should_stop
+        self.slots: list[Slot | None] = []
 
     def run(
         self, episodes: list[int], video: Callable[[int], bool], finish: Callable[[Slot, EpisodeRecord], None]
     ) -> None:
         """Every episode in ``episodes``; ``finish(slot, record)`` is called as each one ends."""
         pending, slots = collections.deque(episodes), [None] * min(self.batch, len(episodes))
+        self.slots = slots  # what a stop request cancels
         self.policy.reset(seed=0, task=self.task)  # the task (index, name) every row shares; noise is per slot
         self.policy.should_stop = self.should_stop
         while pending or any(s is not None for s in slots):
@@ -76,7 +78,7 @@ class BatchedUnit:
                 if slot is None and pending:
                     slots[i] = self._start(i, pending.popleft(), video)
             if self.should_stop():
-                raise EpisodeCancelled(f"{self.task} seed {self.seed}: {sum(s is not None for s in slots)} in flight")
+                raise self._cancelled()
             active = [s for s in slots if s is not None and not s.ended]
             if self.policy.n_obs_steps > 1:  # as act(): every observation joins the history, chunk or not
                 for s in active:
@@ -89,6 +91,11 @@ class BatchedUnit:
                 if slot is not None and slot.ended:
                     finish(slot, self._record(slot))
                     slots[i] = None
+
+    def _cancelled(self) -> EpisodeCancelled:
+        """The run is stopping: no episode in flight is recorded, whatever it got to (they run again on resume)."""
+        in_flight = sum(s is not None for s in self.slots)
+        return EpisodeCancelled(f"{self.task} seed {self.seed} under {self.solver}: {in_flight} in flight")
 
     # ---------------------------------------------------------------- a slot's life
     def _start(self, index: int, episode: int, video: Callable[[int], bool]) -> Slot:
@@ -121,6 +128,8 @@ class BatchedUnit:
         states = [s.generator.get_state() for s in needing]
         try:
             rows = self._predict(needing)
+        except Cancelled as err:  # a stop request during the solve: every episode in flight is dropped, unrecorded
+            raise self._cancelled() from err
         except PolicyFailure as err:
             if len(needing) == 1:
                 needing[0].failure, needing[0].ended = f"{type(err).__name__}: {err}", True
@@ -129,6 +138,8 @@ class BatchedUnit:
                 s.generator.set_state(state)
                 try:
                     self._queue(s, self._predict([s])[0])
+                except Cancelled as cancelled:
+                    raise self._cancelled() from cancelled
                 except PolicyFailure as err:
                     s.failure, s.ended = f"{type(err).__name__}: {err}", True
             return

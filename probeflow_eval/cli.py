@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m probeflow_eval.cli`: through the entry point, quiet before the imports below
+    from probeflow_eval.__main__ import main
+
+    raise SystemExit(main())
+
 import errno
 import functools
+import os
+import signal
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+
+from probeflow_eval._progress import console
 
 app = typer.Typer(
     name="probeflow-eval",
@@ -24,6 +33,8 @@ app = typer.Typer(
 
 #: Exit codes, the same for every command (README "Exit codes").
 EXIT_OK, EXIT_FAULT, EXIT_REFUSED = 0, 1, 2
+#: The reader of stdout went away (``| head``): 128 + SIGPIPE, what a shell reports for any program it stopped.
+EXIT_CLOSED_PIPE = 128 + signal.SIGPIPE
 #: OSErrors that mean the user named a path that cannot be used (refused), not a machine fault mid-work.
 _BAD_PATH = {
     errno.ENOENT,
@@ -57,11 +68,42 @@ def boundary(fn: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
+        except BrokenPipeError as err:
+            if not _reader_gone():
+                typer.echo(f"error: {_one_line(err)}", err=True)  # a pipe of the work's own (a worker's)
+                raise typer.Exit(EXIT_FAULT) from None
+            raise typer.Exit(EXIT_CLOSED_PIPE) from None
         except (ValueError, MissingDependencyError, OSError, FloatingPointError) as err:
             typer.echo(f"error: {_one_line(err)}", err=True)
             raise typer.Exit(_exit_code(err)) from None
+        except KeyboardInterrupt:  # a Ctrl-C before a command's own handler (run's, collect's) is in place
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(128 + signal.SIGINT) from None
 
     return wrapper
+
+
+def _reader_gone() -> bool:
+    """True when stdout or stderr is a pipe whose reader closed it (``| head -1``): stopping to read is normal,
+    so the command leaves quietly. Python's "Note on SIGPIPE": the closed stream's descriptor is pointed at
+    devnull, so the buffered rest is dropped there at exit instead of raising again."""
+    import select
+
+    gone = []
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            fd = stream.fileno()
+            poll = select.poll()
+            poll.register(fd, select.POLLOUT)
+            if any(events & select.POLLERR for _, events in poll.poll(0)):  # a pipe with no reader left
+                gone.append(fd)
+        except (AttributeError, OSError, ValueError):  # no descriptor (a test's capture), or closed
+            continue
+    for fd in gone:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    return bool(gone)
 
 
 def _exit_code(err: BaseException) -> int:
@@ -93,7 +135,7 @@ def solvers_command() -> None:
             for o in cls.options()
         )
         table.add_row(name, cls.summary(), opts)
-    Console().print(table)
+    console().print(table)
 
 
 @app.command("protocols")
@@ -189,7 +231,7 @@ def train_command(
     import json
 
     summary = json.loads((path / "config.json").read_text())["training"]
-    Console().print(
+    console().print(
         f"saved {path}: train loss {summary['initial_train_loss']:.4f} -> {summary['final_train_loss']:.4f} "
         f"({summary['steps_per_s']} steps/s, {summary['examples']} examples)"
     )
@@ -256,7 +298,7 @@ def collect_command(
     except CollectInterrupted as stop:
         typer.echo(f"{stop}; resume with: {config.command(out, tasks, workers)}", err=True)
         raise typer.Exit(stop.exit_code) from None
-    Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
+    console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
 
 
 report_app = typer.Typer(help="Reports rebuilt from stored run directories.", no_args_is_help=True)
@@ -330,7 +372,7 @@ def export_command(
 
     path = export_policy(policy, out, weights_dtype=dtype, overwrite=overwrite)
     size = sum(f.stat().st_size for f in path.iterdir()) / 1e6
-    Console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
+    console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
 
 def _run_option(name: str) -> object:
@@ -673,8 +715,5 @@ def recommend_command(
 
 
 def main() -> None:
+    """The app alone (``probeflow_eval.__main__.main`` is the entry point; this serves scripts installed before)."""
     app()
-
-
-if __name__ == "__main__":
-    main()

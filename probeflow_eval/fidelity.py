@@ -80,8 +80,7 @@ class Replay:
         self.model = policy.model
         self.chunks = chunks
         with torch.inference_mode():
-            device = next(iter(self.model.parameters())).device if hasattr(self.model, "parameters") else "cpu"
-            self.device = device
+            self.device = device = _device(self.model)
             self.cond = self.model.encode(
                 {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in chunks.obs.items()}
             )
@@ -113,6 +112,10 @@ class Replay:
                 solver.solve(self.model.velocity, x0, cond)
                 times.append(1e3 * (time.perf_counter() - start))
         return float(np.median(times)) if times else math.nan
+
+
+def _device(model: Any) -> Any:
+    return next(iter(model.parameters())).device if hasattr(model, "parameters") else "cpu"
 
 
 def rms_error(x: torch.Tensor, reference: torch.Tensor) -> np.ndarray:
@@ -197,10 +200,26 @@ class RecordedRun:
         max_chunks: int | None = None,
         flag: str = "--seeds",
     ) -> Replay:
-        chunks = read_chunk_files(self.path, self.select(seeds, source_solver, flag))
+        chunks = read_chunk_files(self.path, self.select(seeds, source_solver, flag), self.takes)
         if max_chunks is not None and len(chunks) > max_chunks:
             chunks = chunks.subset(list(range(max_chunks)))
         return Replay(self.policy, chunks)
+
+    def takes(self, obs: dict[str, Any], x0: torch.Tensor) -> tuple[str, str] | None:
+        """None when the pinned policy takes a chunk of these inputs (one row each), else (expected, found): the
+        per-chunk shapes of its noise and an encoder that accepts the observation."""
+        model = self.policy.model
+        want, got = [model.horizon, model.action_dim], list(x0.shape[1:])
+        if got != want:
+            return f"the per-chunk shapes the policy takes: x0 {want} (its horizon, action_dim)", f"x0 {got}"
+        device = _device(model)
+        try:
+            with torch.inference_mode():
+                model.encode({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in obs.items()})
+        except Exception as err:  # noqa: BLE001 - any refusal of the encoder means inputs it cannot take
+            shapes = {f"obs.{k}": list(v.shape[1:]) if isinstance(v, torch.Tensor) else "list" for k, v in obs.items()}
+            return "the per-chunk shapes the policy's encoder takes", f"{shapes}, which it refused ({_one(err)})"
+        return None
 
     @functools.cached_property
     def policy(self) -> Any:
@@ -208,6 +227,10 @@ class RecordedRun:
         from probeflow_eval.policies import load_policy
 
         return load_policy(self.policy_spec, device="cpu", suite=self.manifest["config"].get("suite"))
+
+
+def _one(err: BaseException) -> str:
+    return " ".join(f"{type(err).__name__}: {err}".split())[:200]
 
 
 def load_replay(

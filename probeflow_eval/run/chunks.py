@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -93,36 +93,42 @@ def with_chunks(run_dir: Path, records: Iterable[EpisodeRecord]) -> list[Episode
     return present
 
 
-def read_chunks(run_dir: Path, records: Iterable[EpisodeRecord]) -> ChunkSet:
+#: ``takes(obs, x0)``, of one chunk (a row of each tensor): None when the policy takes inputs of these per-chunk
+#: shapes, else (what it expected, what it found): the policy, not the first file read, says which file is odd.
+Takes = Callable[[dict[str, Any], torch.Tensor], tuple[str, str] | None]
+
+
+def read_chunks(run_dir: Path, records: Iterable[EpisodeRecord], takes: Takes | None = None) -> ChunkSet:
     """Every recorded chunk of ``records`` (those without a chunk file are warned about and left out)."""
-    return read_chunk_files(run_dir, with_chunks(run_dir, records))
+    return read_chunk_files(run_dir, with_chunks(run_dir, records), takes)
 
 
-def read_chunk_files(run_dir: Path, records: Iterable[EpisodeRecord]) -> ChunkSet:
+def read_chunk_files(run_dir: Path, records: Iterable[EpisodeRecord], takes: Takes | None = None) -> ChunkSet:
     """The chunks of ``records``, each of whose file must be there and hold what ``write_chunks`` writes, with
-    the same tensor names and per-chunk shapes in every file; the first bad file is a ValueError naming it."""
+    the same tensor names and per-chunk shapes in every file; a bad file is a ValueError naming it.
+
+    Every file is read (and checked alone) before any is compared with the others, so a file whose shapes differ
+    is told from its neighbours by ``takes`` (the policy) or, without it, by what most files hold; never merely
+    by being read after the first."""
+    files = [(rec, _read_file(chunk_file(run_dir, rec.key()), rec)) for rec in records]
+    if not files:
+        raise ValueError(f"{run_dir}: no chunk files to read")
+    _check_shapes([found for _, found in files], takes)
     obs: dict[str, list[Any]] = {}
     x0, source, index = [], [], []
-    first: _ChunkFile | None = None
-    for rec in records:
-        found = _read_file(chunk_file(run_dir, rec.key()), rec)
-        if first is None:
-            first = found
-        _check_like(found, first)
+    for rec, found in files:
         for name, value in {**found.tensors, **found.other}.items():
             obs.setdefault(name, []).append(value)
         x0.append(found.x0)
         source += [rec] * len(found.x0)
         index += list(range(len(found.x0)))
-    if not x0:
-        raise ValueError(f"{run_dir}: no chunk files to read")
     stacked = {
         k: torch.cat(v) if isinstance(v[0], torch.Tensor) else [x for part in v for x in part] for k, v in obs.items()
     }
     return ChunkSet(stacked, torch.cat(x0), source, index)
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False)
 class _ChunkFile:
     path: Path
     x0: torch.Tensor  #: [n_chunks, horizon, action_dim]
@@ -196,15 +202,42 @@ def _check_tensor(path: Path, name: str, value: torch.Tensor, floating: bool = T
         raise _bad(path, f"finite values in {name}", f"{bad} NaN or infinite value(s)")
 
 
-def _check_like(found: _ChunkFile, first: _ChunkFile) -> None:
-    """Every file of one run has the same inputs, each of one per-chunk shape (the stacking needs it)."""
+def _shapes(f: _ChunkFile) -> dict[str, Any]:
+    return {
+        "x0": list(f.x0.shape[1:]),
+        **{f"obs.{k}": list(v.shape[1:]) for k, v in f.tensors.items()},
+        **{f"obs_other.{k}": "list" for k in f.other},
+    }
 
-    def shapes(f: _ChunkFile) -> dict[str, Any]:
-        return {
-            "x0": list(f.x0.shape[1:]),
-            **{f"obs.{k}": list(v.shape[1:]) for k, v in f.tensors.items()},
-            **{f"obs_other.{k}": "list" for k in f.other},
-        }
 
-    if shapes(found) != shapes(first):
-        raise _bad(found.path, f"the per-chunk shapes of {first.path.name}: {shapes(first)}", f"{shapes(found)}")
+def _check_shapes(files: list[_ChunkFile], takes: Takes | None) -> None:
+    """Every file of one run has the same inputs, each of one per-chunk shape (the stacking needs it). Files are
+    grouped by their shapes; a group the policy refuses is named by its first file; if the policy takes several
+    (or none is given), the largest group is the run's and the first file outside it is named; two groups of one
+    size cannot be told apart, so the first file of each is named."""
+    groups: dict[str, list[_ChunkFile]] = {}
+    for f in files:
+        groups.setdefault(json.dumps(_shapes(f), sort_keys=True), []).append(f)
+    if takes is not None:
+        for members in groups.values():
+            first = members[0]
+            refused = takes(_row(first), first.x0[:1])
+            if refused is not None:
+                raise _bad(first.path, *refused)
+    if len(groups) == 1:
+        return
+    ranked = sorted(groups.values(), key=len, reverse=True)
+    run, odd = ranked[0], ranked[1]
+    if len(run) == len(odd):
+        raise ValueError(
+            f"chunk files {run[0].path} and {odd[0].path} hold inputs of different per-chunk shapes "
+            f"({_shapes(run[0])} and {_shapes(odd[0])}): one of them is damaged or from another run"
+        )
+    odd_one = next(f for f in files if all(f is not m for m in run))
+    others = f"the per-chunk shapes of the other {len(run)} files (e.g. {run[0].path.name}): {_shapes(run[0])}"
+    raise _bad(odd_one.path, others, f"{_shapes(odd_one)}")
+
+
+def _row(f: _ChunkFile) -> dict[str, Any]:
+    """The encoder inputs of a file's first chunk, as a batch of one."""
+    return {**{k: v[:1] for k, v in f.tensors.items()}, **{k: v[:1] for k, v in f.other.items()}}

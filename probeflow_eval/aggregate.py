@@ -347,20 +347,42 @@ class OfflineComparison:
     rows: list[OfflineRow]
     rho_mean: float
     rho_p95: float
+    why_undefined: dict[str, str] = dataclasses.field(default_factory=dict)  #: "mean"/"p95" -> why that rho is NaN
+
+
+class NoSharedSolver(ValueError):
+    """A fidelity file and runs with no solver in common."""
 
 
 def offline_vs_closed_loop(
     summaries: list[SolverSummary], offline: Mapping[str, Mapping[str, float]]
 ) -> OfflineComparison:
+    """:class:`NoSharedSolver` when no solver is in both (nothing to put side by side), naming each side's."""
     rows = [
         OfflineRow(s, offline[s.solver]["error_mean"], offline[s.solver]["error_p95"])
         for s in summaries
         if s.solver in offline
     ]
+    if not rows:
+        raise NoSharedSolver(
+            f"the fidelity file shares no solver with the runs, so no offline error stands next to a success: the "
+            f"runs ran {', '.join(s.solver for s in summaries)}; the file holds {', '.join(offline)}"
+        )
     success = [r.summary.success_mean for r in rows]
-    return OfflineComparison(
-        rows, spearman([r.error_mean for r in rows], success), spearman([r.error_p95 for r in rows], success)
-    )
+    errors = {"mean": [r.error_mean for r in rows], "p95": [r.error_p95 for r in rows]}
+    why = {k: reason for k, e in errors.items() if (reason := _why_no_rank_correlation(e, success)) is not None}
+    return OfflineComparison(rows, spearman(errors["mean"], success), spearman(errors["p95"], success), why)
+
+
+def _why_no_rank_correlation(errors: Sequence[float], success: Sequence[float]) -> str | None:
+    """Why :func:`spearman` of these is NaN, in words; None when it is a number."""
+    if len(errors) < 3:
+        return f"{len(errors)} solver(s) in both the runs and the fidelity file; a rank correlation needs 3"
+    if len(set(success)) == 1:
+        return f"every solver in both has the same success ({100 * success[0]:.1f}%)"
+    if len(set(errors)) == 1:
+        return "every solver in both has the same offline error"
+    return None
 
 
 # ------------------------------------------------------------------ what a report shows, computed once

@@ -15,6 +15,7 @@ from probeflow_eval._command import command_line
 from probeflow_eval._io import OutputError, check_outputs, make_dir, write_text, write_together
 from probeflow_eval.aggregate import (
     Analysis,
+    NoSharedSolver,
     OfflineComparison,
     SolverSummary,
     analyze,
@@ -85,7 +86,10 @@ def write_markdown(
     records, manifests = load_runs(run_dirs)
     offline = read_fidelity(fidelity) if fidelity is not None else None
     partition = _partition(manifests[0]["config"]["suite"])
-    stats = analyze(records, _labels(manifests), partition, offline["rows"] if offline is not None else None)
+    try:
+        stats = analyze(records, _labels(manifests), partition, offline["rows"] if offline is not None else None)
+    except NoSharedSolver as err:
+        raise ValueError(f"--fidelity {fidelity}: {err}") from None
     figures, notes = _figure_plan(records, stats, out) if plots else ([], [])
     _check_report_outputs([out, *(f.path for f in figures)], run_dirs, fidelity, overwrite)
     text = _markdown(
@@ -335,13 +339,24 @@ def _offline_section(comparison: OfflineComparison, fidelity: Path | None, offli
         "## Offline chunk error against closed-loop success",
         "",
         f"Offline errors from `{fidelity}` ({offline['chunks']} recorded chunks, "
-        f"against `{offline['reference']}`). "
-        f"Spearman's rank correlation of success with the mean error: {comparison.rho_mean:.2f}, with the p95 "
-        f"error: {comparison.rho_p95:.2f} (negative: more error, less success).",
+        f"against `{offline['reference']}`). {_rank_correlation(comparison)}",
         "",
         offline_table(comparison),
         "",
     ]
+
+
+def _rank_correlation(comparison: OfflineComparison) -> str:
+    """Spearman's rho of success with each error, or in words why it is not defined (never a bare nan)."""
+    why = comparison.why_undefined
+    head = "Spearman's rank correlation of success with the"
+    if "mean" in why and why.get("p95") == why["mean"]:
+        return f"{head} offline error: not defined ({why['mean']})."
+
+    def rho(which: str) -> str:
+        return f"not defined ({why[which]})" if which in why else f"{getattr(comparison, f'rho_{which}'):.2f}"
+
+    return f"{head} mean error: {rho('mean')}, with the p95 error: {rho('p95')} (negative: more error, less success)."
 
 
 @dataclasses.dataclass(frozen=True)

@@ -122,6 +122,7 @@ def interrupt_and_resume(checkpoint, tmp_path, send, expected_code, *extra):
     elapsed = time.monotonic() - t0
     assert proc.returncode == expected_code, err.decode()[-3000:]
     assert "resume with: probeflow-eval run" in err.decode()
+    assert "Traceback" not in err.decode(), err.decode()[-3000:]  # no worker's either
     assert gone(members | processes_of(proc.pid)) == set(), "processes of the run outlived it"
     summary = json.loads((out / "summary.json").read_text())  # written on the way out, strict JSON
     partial = len((out / "episodes.jsonl").read_text().splitlines())
@@ -182,8 +183,9 @@ def test_a_second_ctrl_c_exits_at_once(checkpoint, tmp_path):
     os.killpg(proc.pid, signal.SIGINT)
     time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGINT)
-    proc.communicate(timeout=EXIT_DEADLINE_S)
+    _, err = proc.communicate(timeout=EXIT_DEADLINE_S)
     assert proc.returncode == 130
+    assert "Traceback" not in err.decode(), err.decode()[-3000:]
     assert gone(members) == set()
     lines = (out / "episodes.jsonl").read_bytes()
     assert lines.endswith(b"\n") and all(json.loads(x) for x in lines.splitlines())  # never half a record

@@ -35,6 +35,7 @@ app = typer.Typer(
 EXIT_OK, EXIT_FAULT, EXIT_REFUSED = 0, 1, 2
 #: The reader of stdout went away (``| head``): 128 + SIGPIPE, what a shell reports for any program it stopped.
 EXIT_CLOSED_PIPE = 128 + signal.SIGPIPE
+EXIT_INTERRUPTED = 128 + signal.SIGINT
 #: OSErrors that mean the user named a path that cannot be used (refused), not a machine fault mid-work.
 _BAD_PATH = {
     errno.ENOENT,
@@ -60,7 +61,9 @@ def boundary(fn: Callable[..., Any]) -> Callable[..., Any]:
 
     Bad input (ValueError, a missing file, a missing optional dependency, a path that cannot be used) exits 2;
     a machine fault during the work (a full disk, an I/O error) or a diverged training exits 1. A bug still
-    shows its traceback, so it can be reported.
+    shows its traceback, so it can be reported. A reader that stopped reading (``| head -1``) ends the command
+    with 141 and nothing on stderr, as a shell reports any program SIGPIPE stopped; a Ctrl-C before the command's
+    own handler is in place (``run``'s and ``collect``'s clean stop) is one line and 130.
     """
     from probeflow_eval.envs import MissingDependencyError
 
@@ -78,7 +81,7 @@ def boundary(fn: Callable[..., Any]) -> Callable[..., Any]:
             raise typer.Exit(_exit_code(err)) from None
         except KeyboardInterrupt:  # a Ctrl-C before a command's own handler (run's, collect's) is in place
             typer.echo("interrupted", err=True)
-            raise typer.Exit(128 + signal.SIGINT) from None
+            raise typer.Exit(EXIT_INTERRUPTED) from None
 
     return wrapper
 

@@ -114,6 +114,17 @@ def test_ctrl_c_while_the_cli_imports_is_one_line_and_130():
         assert err.decode().strip().splitlines() == ["interrupted while starting; nothing was done"], module
 
 
+def test_ctrl_c_inside_a_command_without_its_own_handler_is_one_line_and_130(monkeypatch):
+    import probeflow_eval.protocols
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(probeflow_eval.protocols, "protocols_markdown", interrupted)
+    res = invoke("protocols")
+    assert (res.exit_code, res.stderr.strip()) == (130, "interrupted"), res.output  # was click's "Aborted!", exit 1
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 @pytest.mark.parametrize("moment", list(MOMENTS))

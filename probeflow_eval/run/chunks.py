@@ -212,7 +212,7 @@ def _shapes(f: _ChunkFile) -> dict[str, Any]:
 
 def _check_shapes(files: list[_ChunkFile], takes: Takes | None) -> None:
     """Every file of one run has the same inputs, each of one per-chunk shape (the stacking needs it). Files are
-    grouped by their shapes; a group the policy refuses is named by its first file; if the policy takes several
+    grouped by their shapes; a group the policy refuses is named by a file of it; if the policy takes several
     (or none is given), the largest group is the run's and the first file outside it is named; two groups of one
     size cannot be told apart, so the first file of each is named."""
     groups: dict[str, list[_ChunkFile]] = {}
@@ -220,10 +220,10 @@ def _check_shapes(files: list[_ChunkFile], takes: Takes | None) -> None:
         groups.setdefault(json.dumps(_shapes(f), sort_keys=True), []).append(f)
     if takes is not None:
         for members in groups.values():
-            first = members[0]
-            refused = takes(_row(first), first.x0[:1])
+            sample = next((m for m in members if len(m.x0)), None)  # a stopped episode's file may keep no chunk
+            refused = takes(_row(sample), sample.x0[:1]) if sample is not None else None
             if refused is not None:
-                raise _bad(first.path, *refused)
+                raise _bad(sample.path, *refused)
     if len(groups) == 1:
         return
     ranked = sorted(groups.values(), key=len, reverse=True)

@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # `python -m probeflow_eval.cli`: through the entry point, quiet before the imports below
+    from probeflow_eval.__main__ import main
+
+    raise SystemExit(main())
+
 import errno
 import functools
+import os
+import signal
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
+
+from probeflow_eval._progress import console
 
 app = typer.Typer(
     name="probeflow-eval",
@@ -22,10 +31,13 @@ app = typer.Typer(
 )
 
 
-#: Exit codes, the same for every command (README "Exit codes"). EXIT_UNDECIDED: ``recommend`` finished, but its
-#: evidence cannot separate candidates, so it names no spec (its last line says so; a script's ``set -e`` stops
-#: there instead of passing that line on as a solver).
+#: Exit codes, the same for every command (docs/reliability.md "Exit codes"). EXIT_UNDECIDED: ``recommend``
+#: finished, but its evidence cannot separate candidates, so it names no spec (its last line says so; a script's
+#: ``set -e`` stops there instead of passing that line on as a solver).
 EXIT_OK, EXIT_FAULT, EXIT_REFUSED, EXIT_UNDECIDED = 0, 1, 2, 3
+#: The reader of stdout went away (``| head``): 128 + SIGPIPE, what a shell reports for any program it stopped.
+EXIT_CLOSED_PIPE = 128 + signal.SIGPIPE
+EXIT_INTERRUPTED = 128 + signal.SIGINT
 #: OSErrors that mean the user named a path that cannot be used (refused), not a machine fault mid-work.
 _BAD_PATH = {
     errno.ENOENT,
@@ -51,7 +63,9 @@ def boundary(fn: Callable[..., Any]) -> Callable[..., Any]:
 
     Bad input (ValueError, a missing file, a missing optional dependency, a path that cannot be used) exits 2;
     a machine fault during the work (a full disk, an I/O error) or a diverged training exits 1. A bug still
-    shows its traceback, so it can be reported.
+    shows its traceback, so it can be reported. A reader that stopped reading (``| head -1``) ends the command
+    with 141 and nothing on stderr, as a shell reports any program SIGPIPE stopped; a Ctrl-C before the command's
+    own handler is in place (``run``'s and ``collect``'s clean stop) is one line and 130.
     """
     from probeflow_eval.envs import MissingDependencyError
 
@@ -59,11 +73,42 @@ def boundary(fn: Callable[..., Any]) -> Callable[..., Any]:
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
+        except BrokenPipeError as err:
+            if not _reader_gone():
+                typer.echo(f"error: {_one_line(err)}", err=True)  # a pipe of the work's own (a worker's)
+                raise typer.Exit(EXIT_FAULT) from None
+            raise typer.Exit(EXIT_CLOSED_PIPE) from None
         except (ValueError, MissingDependencyError, OSError, FloatingPointError) as err:
             typer.echo(f"error: {_one_line(err)}", err=True)
             raise typer.Exit(_exit_code(err)) from None
+        except KeyboardInterrupt:  # a Ctrl-C before a command's own handler (run's, collect's) is in place
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(EXIT_INTERRUPTED) from None
 
     return wrapper
+
+
+def _reader_gone() -> bool:
+    """True when stdout or stderr is a pipe whose reader closed it (``| head -1``): stopping to read is normal,
+    so the command leaves quietly. Python's "Note on SIGPIPE": the closed stream's descriptor is pointed at
+    devnull, so the buffered rest is dropped there at exit instead of raising again."""
+    import select
+
+    gone = []
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            fd = stream.fileno()
+            poll = select.poll()
+            poll.register(fd, select.POLLOUT)
+            if any(events & select.POLLERR for _, events in poll.poll(0)):  # a pipe with no reader left
+                gone.append(fd)
+        except (AttributeError, OSError, ValueError):  # no descriptor (a test's capture), or closed
+            continue
+    for fd in gone:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    return bool(gone)
 
 
 def _exit_code(err: BaseException) -> int:
@@ -95,7 +140,7 @@ def solvers_command() -> None:
             for o in cls.options()
         )
         table.add_row(name, cls.summary(), opts)
-    Console().print(table)
+    console().print(table)
 
 
 @app.command("protocols")
@@ -191,7 +236,7 @@ def train_command(
     import json
 
     summary = json.loads((path / "config.json").read_text())["training"]
-    Console().print(
+    console().print(
         f"saved {path}: train loss {summary['initial_train_loss']:.4f} -> {summary['final_train_loss']:.4f} "
         f"({summary['steps_per_s']} steps/s, {summary['examples']} examples)"
     )
@@ -258,7 +303,7 @@ def collect_command(
     except CollectInterrupted as stop:
         typer.echo(f"{stop}; resume with: {config.command(out, tasks, workers)}", err=True)
         raise typer.Exit(stop.exit_code) from None
-    Console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
+    console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
 
 
 report_app = typer.Typer(help="Reports rebuilt from stored run directories.", no_args_is_help=True)
@@ -332,7 +377,7 @@ def export_command(
 
     path = export_policy(policy, out, weights_dtype=dtype, overwrite=overwrite)
     size = sum(f.stat().st_size for f in path.iterdir()) / 1e6
-    Console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
+    console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
 
 def _run_option(name: str) -> object:
@@ -679,8 +724,5 @@ def recommend_command(
 
 
 def main() -> None:
+    """The app alone (``probeflow_eval.__main__.main`` is the entry point; this serves scripts installed before)."""
     app()
-
-
-if __name__ == "__main__":
-    main()

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import probeflow_eval.recommend.screen as screening
-from probeflow_eval._io import check_output_dir, make_dir, refuse_link
+from probeflow_eval._io import check_dir, check_output_dir, make_dir, refuse_link
 from probeflow_eval._json import dumps, write_atomic
 from probeflow_eval.recommend.config import RecommendConfig
 from probeflow_eval.recommend.decide import Decision, decide, ladder_search
@@ -104,6 +104,7 @@ class Recommendation:
 
         run_config = self.config.run_config(solvers, seeds, **overrides)
         out = self.out / name
+        check_dir(out, root=self.out)  # confirm/ or confirm/screened a link: refused, nothing written into it
         if not work_remains(run_config, out):
             records = read_run(out)[1]
             return summarize(records, order=run_config.specs)

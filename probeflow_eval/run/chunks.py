@@ -48,9 +48,9 @@ def write_chunks(run_dir: Path, key: RecordKey, inputs: list[dict[str, Any]]) ->
     # other entries (a language-conditioned model's task text): per chunk, as JSON in the file's metadata
     text = {n: [c["obs"][n] for c in inputs] for n in names if not is_tensor[n]}
     path = chunk_file(run_dir, key)
-    make_dir(path.parent)
+    make_dir(path.parent, root=run_dir)  # chunks/<task>/ made and entered without following a link
     metadata = {"format": FORMAT, "key": json.dumps(list(key)), "obs_other": json.dumps(text)}
-    write_bytes(path, save(tensors, metadata=metadata))
+    write_bytes(path, save(tensors, metadata=metadata), root=run_dir)
 
 
 @dataclasses.dataclass

@@ -21,7 +21,7 @@ the user's spelling) read the same: their specs are canonicalised on the way in.
 Records are read strictly: a line that is not a record of this run's config (a wrong type, ``"success":
 "false"``, a task, seed, episode or solver the manifest does not have) is damaged, named by file:line, moved
 aside on resume, and its episode runs again. Every write goes through ``probeflow_eval._io`` (no link is
-followed; a member of the directory that is a link is refused).
+followed at any depth below the run directory; a run directory holding one, or that is one, is refused).
 
 A run holds an exclusive ``flock`` on ``.lock`` for its whole life, so a second run on the same directory is
 refused, naming the holder's pid; the lock dies with its process, so a killed run never blocks the next one.
@@ -42,7 +42,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._io import make_dir, open_append, open_lock, refuse_link, write_all
+from probeflow_eval._io import check_dir, make_dir, open_append, open_lock, refuse_link, write_all
 from probeflow_eval._json import dumps, write_atomic
 from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig, canonical_identity, canonical_spec
@@ -248,9 +248,9 @@ class RunDir:
         """Create ``path`` for ``config`` or reopen it to resume; refuse a different config or a live writer."""
         path = Path(path)
         try:
-            make_dir(path)
-            _refuse_linked_members(path)
-            lock_fd = open_lock(path / LOCK)
+            make_dir(refuse_link(path))
+            _refuse_linked_members(path, config)
+            lock_fd = open_lock(path / LOCK, root=path)
         except OSError as err:
             raise ValueError(f"cannot write the output directory {path}: {err.strerror or err}") from None
         try:
@@ -384,12 +384,21 @@ def _append_lines(path: Path, lines: list[str]) -> None:
         os.close(fd)
 
 
-def _refuse_linked_members(path: Path) -> None:
-    """A run directory someone handed over may hold links planted to redirect our writes: refuse it whole."""
+def _refuse_linked_members(path: Path, config: RunConfig) -> None:
+    """A run directory someone handed over may hold links planted to redirect our writes: refuse it whole, before
+    anything is written: its files, the folders below it the run writes into (``videos/``, ``chunks/<task>/``)
+    and the files in those (their writers refuse a link planted later, too)."""
+    from probeflow_eval.run.chunks import CHUNKS
+    from probeflow_eval.video import VIDEOS
+
     for name in MEMBERS:
         refuse_link(path / name)
-    if (path / "chunks").is_symlink():
-        refuse_link(path / "chunks")
+    for folder in (path / VIDEOS, *(path / CHUNKS / task for task in config.tasks)):
+        check_dir(folder, root=path)
+        if folder.is_dir():
+            with os.scandir(folder) as entries:
+                for entry in entries:
+                    refuse_link(entry.path)
 
 
 def _provenance() -> dict[str, Any]:

@@ -178,7 +178,7 @@ class Worker:
                 from probeflow_eval.video import write_video
 
                 name = f"{unit.task}__{choice.label.replace('/', '-')}__seed{unit.seed}_ep{episode}.gif"
-                write_video(self.video_dir / name, frames)
+                write_video(self.video_dir / name, frames, root=self.video_dir.parent)
             if self.chunk_dir is not None:  # before the record: a record on disk always has its chunks
                 from probeflow_eval.run.chunks import write_chunks
 

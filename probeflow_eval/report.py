@@ -230,15 +230,16 @@ def _batch_rule(make_solver: Any, spec: str) -> str:
 
 
 def run_protocol(manifest: dict[str, Any]) -> str:
-    """The protocol a run used: its config's, or ``project`` for runs made before protocols were named."""
-    return str(manifest["config"].get("protocol") or "project")
+    """The protocol a run used (``read_manifest`` names ``project`` for runs made before protocols were named,
+    and refuses a name it does not know)."""
+    return str(manifest["config"]["protocol"])
 
 
 def _protocol_text(manifest: dict[str, Any]) -> str:
-    from probeflow_eval.protocols import PROTOCOLS
+    from probeflow_eval.protocols import get_protocol
 
     name = run_protocol(manifest)
-    return f"`{name}` ({PROTOCOLS.get(name).summary})" if name in PROTOCOLS else f"`{name}`"
+    return f"`{name}` ({get_protocol(name).summary})"
 
 
 def check_one_protocol(manifests: list[dict[str, Any]], runs: list[Any]) -> None:

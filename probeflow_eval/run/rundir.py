@@ -46,8 +46,8 @@ from probeflow_eval._io import make_dir, open_append, open_lock, refuse_link, wr
 from probeflow_eval._json import dumps, write_atomic
 from probeflow_eval.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig, canonical_identity, canonical_spec
+from probeflow_eval.run.manifest import FORMAT, VERSION, read_manifest_file
 
-FORMAT, VERSION = "probeflow-run", 2
 MANIFEST, EPISODES, REJECTED, ERRORS, SUMMARY, LOCK = (
     "manifest.json",
     "episodes.jsonl",
@@ -178,32 +178,12 @@ def _config_check(config: dict[str, Any] | None) -> Any:
 
 
 def read_manifest(run: Path) -> dict[str, Any]:
+    """A run directory's manifest, checked against the one schema every reader shares and upgraded to the latest
+    version (``probeflow_eval.run.manifest``); ValueError naming the file and the field that does not fit."""
     path = Path(run) / MANIFEST
     if not path.is_file():
         raise FileNotFoundError(f"{run} is not a run directory: no {MANIFEST} (make one with `probeflow-eval run`)")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON: {err}") from None
-    if not isinstance(manifest, dict):
-        raise ValueError(f"{path} is not a run manifest: expected a JSON object, got {type(manifest).__name__}")
-    version = manifest.get("version", 1)
-    if (
-        manifest.get("format", FORMAT) != FORMAT
-        or isinstance(version, bool)
-        or not isinstance(version, int)
-        or not 1 <= version <= VERSION
-    ):
-        raise ValueError(
-            f"{path} is a {manifest.get('format')!r} version {version!r} manifest; this probeflow-eval "
-            f"reads {FORMAT!r} versions 1 to {VERSION}"
-        )
-    config = manifest.get("config")
-    if not isinstance(config, dict) or not isinstance(config.get("solvers"), list) or not config["solvers"]:
-        raise ValueError(f"{path} is not a run manifest: its 'config' must be an object listing the run's solvers")
-    if "policy_pin" in manifest and not isinstance(manifest["policy_pin"], dict):
-        raise ValueError(f"{path}: 'policy_pin' must be an object, got {manifest['policy_pin']!r}")
-    return manifest
+    return read_manifest_file(path)
 
 
 def pinned_policy(manifest: dict[str, Any], run: Path) -> str:
@@ -218,9 +198,7 @@ def pinned_policy(manifest: dict[str, Any], run: Path) -> str:
 
 def labels_of(manifest: dict[str, Any]) -> dict[str, str]:
     """Canonical spec -> the spelling the run's user gave (report rows), for every manifest version."""
-    if "solvers" in manifest:
-        return {s["spec"]: s["label"] for s in manifest["solvers"]}
-    return {canonical_spec(label): label for label in manifest["config"]["solvers"]}
+    return {s["spec"]: s["label"] for s in manifest["solvers"]}  # version 1's are filled in by read_manifest
 
 
 def read_run(run: Path) -> tuple[dict[str, Any], list[EpisodeRecord]]:

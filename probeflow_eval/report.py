@@ -230,9 +230,9 @@ def _batch_rule(make_solver: Any, spec: str) -> str:
 
 
 def run_protocol(manifest: dict[str, Any]) -> str:
-    """The protocol a run used (``read_manifest`` names ``project`` for runs made before protocols were named,
-    and refuses a name it does not know)."""
-    return str(manifest["config"]["protocol"])
+    """The protocol a run used: ``read_manifest`` names ``project`` for runs made before protocols were named
+    (as this does for a bare config) and refuses a name it does not know."""
+    return str(manifest["config"].get("protocol", "project"))
 
 
 def _protocol_text(manifest: dict[str, Any]) -> str:

@@ -42,6 +42,8 @@ from probeflow_eval.experts import EXPERT_STYLES, make_expert
 #: Demonstrations use env seeds from here on; evaluation seeds stay below it, so no test scene is a demo scene.
 #: (Suites with a fixed set of scenes map seeds onto it, LIBERO as init state = seed % 50: use ``first_scene``.)
 DEMO_SEED_BASE = 100_000
+#: Scenes each collection seed owns above DEMO_SEED_BASE (seed s: s * SCENES_PER_SEED + first_scene + ...).
+SCENES_PER_SEED = 10_000
 JOURNAL, JOURNAL_FORMAT = "collect.json", "probeflow-collect/1"
 #: Seconds a stopping worker gets to cancel its task and exit before it is killed.
 STOP_GRACE_S = 5.0
@@ -64,12 +66,12 @@ class CollectConfig:
     first_scene: int = 0
 
     def __post_init__(self) -> None:
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if self.first_scene < 0:
-            raise ValueError(f"first_scene must be >= 0, got {self.first_scene}")
-        if self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        from probeflow_eval.run.config import MAX_EPISODE_STEPS, MAX_EPISODES, MAX_SEED, check_int
+
+        check_int(self.episodes, "episodes", 1, MAX_EPISODES)
+        check_int(self.seed, "seed", 0, MAX_SEED)  # a negative seed would reach below DEMO_SEED_BASE: test scenes
+        check_int(self.first_scene, "first_scene", 0, SCENES_PER_SEED - MAX_EPISODES)  # seeds' scenes never overlap
+        check_int(self.max_episode_steps, "max_episode_steps", 1, MAX_EPISODE_STEPS)
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
         EXPERT_STYLES.get(self.style)  # unknown style -> the list of valid ones
@@ -116,7 +118,7 @@ def env_seed(config: CollectConfig, episode: int, n_modes: int = 1) -> int:
     """Scene seed of a demonstration. A multimodal expert shows every scene once in each of its modes
     (episodes ``k * n_modes ... k * n_modes + n_modes - 1`` share scene ``k``), so the mode cannot be read off
     the scene: with one mode per scene a network can memorise scene -> mode and the data are unimodal again."""
-    return DEMO_SEED_BASE + config.seed * 10_000 + config.first_scene + episode // n_modes
+    return DEMO_SEED_BASE + config.seed * SCENES_PER_SEED + config.first_scene + episode // n_modes
 
 
 def state_layout(env) -> list[tuple[str, int]] | None:
@@ -206,8 +208,9 @@ def collect(
     scenes are the same as with one worker, so the dataset does not depend on it. ``out`` is checked before any
     work: a complete dataset there is refused unless ``overwrite``; an unfinished one of this config resumes.
     """
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    from probeflow_eval.run.config import MAX_WORKERS, check_int
+
+    check_int(workers, "workers", 1, MAX_WORKERS)
     out = Path(out)
     journal = _Journal.open(out, config, overwrite)
     from probeflow_eval.run.interrupt import Interrupt  # after the checks: it brings torch, seconds to import

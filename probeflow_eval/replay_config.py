@@ -15,6 +15,8 @@ from typing import Any
 from probeflow_eval._command import command_line
 from probeflow_eval.calibrate import calibrate
 from probeflow_eval.fidelity import DEFAULT_REFERENCE, DEFAULT_TOLERANCE
+from probeflow_eval.run.config import check_number
+from probeflow_eval.solvers._base import MAX_STEPS
 
 
 def ints(value: str, what: str) -> tuple[int, ...]:
@@ -26,6 +28,12 @@ def ints(value: str, what: str) -> tuple[int, ...]:
         return tuple(int(v) for v in items)
     except ValueError:
         raise ValueError(f"{what} must be comma-separated ints, got {value!r}") from None
+
+
+def _refuse_empty_solver(recorded_under: str | None) -> None:
+    """``--recorded-under ''`` is a mistake, not "any solver" (leaving the flag out is)."""
+    if recorded_under is not None and not recorded_under.strip():
+        raise ValueError("--recorded-under must be a solver spec the run recorded under (leave it out for all), got ''")
 
 
 def _given(options: dict[str, Any]) -> dict[str, Any]:
@@ -43,6 +51,10 @@ class FidelityConfig:
     seeds: tuple[int, ...] | None = None  #: None: every seed recorded
     recorded_under: str | None = None  #: None: chunks recorded under any solver
     max_chunks: int | None = None
+
+    def __post_init__(self) -> None:
+        check_number(self.tolerance, "--tolerance", 0, open_low=True)
+        _refuse_empty_solver(self.recorded_under)
 
     @classmethod
     def resolve(cls, run: Path, *, solvers: Any = None, seeds: str | None = None, **given: Any) -> FidelityConfig:
@@ -104,6 +116,13 @@ class CalibrateConfig:
     test_seeds: tuple[int, ...] | None = None  #: None: the others
     reference: str = _calibrate_default("reference")
     recorded_under: str | None = None
+
+    def __post_init__(self) -> None:
+        _refuse_empty_solver(self.recorded_under)
+        if self.tolerance is not None:
+            check_number(self.tolerance, "--tolerance", 0, open_low=True)
+        if self.nfe_budget is not None:
+            check_number(self.nfe_budget, "--nfe-budget", 1, MAX_STEPS, "NFE per chunk")
 
     @classmethod
     def resolve(

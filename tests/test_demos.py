@@ -72,7 +72,7 @@ def test_via_point_modes_detour_to_opposite_sides_and_succeed(tmp_path):
 def test_collect_config_checks_input():
     from probeflow_eval.collect import CollectConfig
 
-    with pytest.raises(ValueError, match="episodes must be >= 1, got 0"):
+    with pytest.raises(ValueError, match=r"episodes must be an int in 1..1000, got 0"):
         CollectConfig("metaworld_mt50", ("reach-v3",), episodes=0)
     with pytest.raises(ValueError, match=r"unknown expert style 'viapoint'.*did you mean 'via_point'"):
         CollectConfig("metaworld_mt50", ("reach-v3",), style="viapoint")
@@ -146,7 +146,7 @@ def test_first_scene_moves_demos_off_the_evaluation_scenes():
 
     config = CollectConfig("libero_object", ("t",), episodes=4, style="scripted", first_scene=10)
     assert [env_seed(config, e) % 50 for e in range(4)] == [10, 11, 12, 13]  # LIBERO: init state = seed % 50
-    with pytest.raises(ValueError, match="first_scene must be >= 0, got -1"):
+    with pytest.raises(ValueError, match=r"first_scene must be an int in 0..9000, got -1"):
         CollectConfig("metaworld_mt50", ("reach-v3",), first_scene=-1)
 
 
@@ -183,7 +183,7 @@ def test_parallel_collection_gives_the_same_dataset(tmp_path):
     for task in config.tasks:
         assert np.array_equal(a.tasks[task].state, b.tasks[task].state)
         assert np.array_equal(a.tasks[task].action, b.tasks[task].action)
-    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
+    with pytest.raises(ValueError, match=r"workers must be an int in 1..256, got 0"):
         collect(config, tmp_path / "zero", workers=0)
     assert not (tmp_path / "zero").exists()
 

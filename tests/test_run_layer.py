@@ -61,7 +61,7 @@ def tiny(checkpoint, out, *extra):
         (["--solver", "euler:n=10", "--solver", "euler"], "--solver euler:n=10 and --solver euler are the same solver"),
         (["--solver", "euler:n=2", "--n-action-steps", "0"], "--n-action-steps must be an int in 1..16"),
         (["--solver", "euler:n=2", "--n-action-steps", "17"], "--n-action-steps must be an int in 1..16"),
-        (["--solver", "euler:n=2", "--max-steps", "0"], "--max-steps must be an int >= 1"),
+        (["--solver", "euler:n=2", "--max-steps", "0"], "--max-steps must be an int in 1..10000, got 0"),
         (["--solver", "euler:n=2", "--device", "cuda:0"], "CUDA is not available"),
     ],
 )

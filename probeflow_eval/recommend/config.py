@@ -65,7 +65,7 @@ class RecommendConfig:
             tasks=tasks,
             policy=policy,
             solvers=["euler:n=1"],
-            episodes=episodes or quick_defaults.get("episodes"),
+            episodes=quick_defaults.get("episodes") if episodes is None else episodes,  # 0 is refused, not quick
             seeds="0",
             max_steps=max_steps,
             protocol=protocol,
@@ -168,6 +168,12 @@ def _objective(
 
     ``--match REF`` names the reference; with a budget, ``--reference`` may (default: the policy's own solver,
     else euler:n=50)."""
+    from probeflow_eval.run.config import check_number
+    from probeflow_eval.solvers._base import MAX_STEPS
+
+    max_ms = 60_000.0  # a minute per chunk: past any controller's deadline
+    if match is not None and not match.strip():
+        raise ValueError("--match must be a solver spec, e.g. euler:n=50 (leave it out for the policy's own), got ''")
     if match is not None and reference is not None:
         raise ValueError("--match REF names the reference; leave --reference out beside it")
     if reference is not None:
@@ -180,14 +186,12 @@ def _objective(
     if len(given) > 1:
         raise ValueError(f"give one of --match REF, --nfe-budget B and --ms-budget M, got {' and '.join(given)}")
     if nfe_budget is not None:
-        if not nfe_budget >= 1:
-            raise ValueError(f"--nfe-budget must be >= 1 NFE per chunk, got {nfe_budget}")
-        return Objective("nfe", float(nfe_budget)), reference or ""
+        budget = check_number(nfe_budget, "--nfe-budget", 1, MAX_STEPS, "NFE per chunk")
+        return Objective("nfe", budget), reference or ""
     if ms_budget is not None:
-        if not ms_budget > 0:
-            raise ValueError(f"--ms-budget must be > 0 ms per chunk, got {ms_budget}")
-        return Objective("ms", float(ms_budget)), reference or ""
-    if match is not None and match.strip():
+        budget = check_number(ms_budget, "--ms-budget", 0, max_ms, "ms per chunk", open_low=True)
+        return Objective("ms", budget), reference or ""
+    if match is not None:
         make_solver(match)  # a bad spec is named here
         return Objective("match"), match.strip()
     return Objective("match"), reference or ""

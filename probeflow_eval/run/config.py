@@ -10,7 +10,7 @@ re-parse anything.
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,32 @@ MAX_EPISODES, MAX_SEED, MAX_BATCH = (
     99,
     256,
 )  # scene seeds are seed * 1000 + episode (see run.episode.episode_seed)
+#: The longest episode a command may ask for (env steps; the protocols' budgets are at most 520), and the most
+#: worker processes one command may start.
+MAX_EPISODE_STEPS, MAX_WORKERS = 10_000, 256
+
+
+def check_int(value: Any, what: str, low: int, high: int) -> int:
+    """``value`` as an int in ``low..high``; a ValueError that states the bound otherwise (True is no count)."""
+    if not is_int(value) or not low <= value <= high:
+        raise ValueError(f"{what} must be an int in {low}..{high}, got {value!r}")
+    return int(value)
+
+
+def check_number(
+    value: Any, what: str, low: float, high: float | None = None, unit: str = "", *, open_low: bool = False
+) -> float:
+    """``value`` as a finite float in ``[low, high]`` (``(low, ...`` with ``open_low``; None: no upper bound); a
+    ValueError that states the bound otherwise, inf and nan included."""
+    try:
+        number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
+    except OverflowError:  # an int too large for a float
+        number = math.inf
+    above = low < number if open_low else low <= number
+    if not (math.isfinite(number) and above and (high is None or number <= high)):
+        bound = f"{'>' if open_low else '>='} {low:g}" + ("" if high is None else f" and <= {high:g}")
+        raise ValueError(f"{what} must be {bound}{f' {unit}' if unit else ''} (a finite number), got {value!r}")
+    return number
 
 
 def _field(default: Any, flag: str, help: str, **kwargs: Any) -> Any:
@@ -156,6 +182,7 @@ class RunConfig:
             batch=batch,
         )
         given = {k: v for k, v in raw.items() if v is not None}
+        _refuse_empty_names(given)
         suite_obj = get_suite(given.get("suite", _DEFAULTS["suite"]))  # an unknown suite is named before anything else
         if isinstance(tasks, str):
             given["tasks"] = suite_obj.resolve(tasks)
@@ -188,12 +215,14 @@ class RunConfig:
             raise ValueError(
                 f"--config reruns a stored config; leave out the run flags given beside it ({', '.join(named)})"
             )
+        from probeflow_eval.run.manifest import read_manifest_file  # the schema every manifest reader shares
+
         try:
-            data = json.loads(Path(path).read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"--config {path}: cannot read a manifest.json ({err})") from None
-        config = cls.from_json(data.get("config") if isinstance(data, dict) else None)
-        if isinstance(data.get("policy_pin"), dict):  # the same checkpoint, or refused
+            data = read_manifest_file(path)
+        except OSError as err:
+            raise ValueError(f"--config {path}: cannot read a manifest.json ({err.strerror or err})") from None
+        config = cls.from_json(data["config"])
+        if "policy_pin" in data:  # the same checkpoint, or refused
             from probeflow_eval.policies import check_pin, pin_policy
 
             check_pin(data["policy_pin"], now=pin_policy(config.policy), what=f"the run of --config {path}")
@@ -357,6 +386,19 @@ def _seeds(seeds: str | Sequence[int]) -> tuple[int, ...]:
         raise ValueError(f"--seeds must be a comma-separated list of ints, got {seeds!r}") from None
 
 
+def _refuse_empty_names(given: dict[str, Any]) -> None:
+    """An empty ``--policy`` or ``--protocol`` is a mistake, not "the default" (leaving the flag out is)."""
+    from probeflow_eval.protocols import list_protocols
+
+    expected = {
+        "policy": "a bundled policy name or a checkpoint directory",
+        "protocol": f"one of {', '.join(list_protocols())}",
+    }
+    for name, what in expected.items():
+        if isinstance(given.get(name), str) and not given[name].strip():
+            raise ValueError(f"--{name} must be {what} (leave the flag out for its default), got {given[name]!r}")
+
+
 def _check_counts(c: RunConfig) -> None:
     if not is_int(c.episodes) or not 1 <= c.episodes <= MAX_EPISODES:
         raise ValueError(f"episodes must be in 1..{MAX_EPISODES} (per task and seed), got {c.episodes}")
@@ -366,12 +408,10 @@ def _check_counts(c: RunConfig) -> None:
         raise ValueError(f"seeds must be distinct ints in 0..{MAX_SEED}, got {list(c.seeds)}")
     if not is_int(c.batch) or not 1 <= c.batch <= MAX_BATCH:
         raise ValueError(f"--batch must be an int in 1..{MAX_BATCH}, got {c.batch!r}")
-    if not is_int(c.max_steps) or c.max_steps < 1:
-        raise ValueError(f"--max-steps must be an int >= 1, got {c.max_steps!r}")
+    check_int(c.max_steps, "--max-steps", 1, MAX_EPISODE_STEPS)
     if not isinstance(c.record_chunks, bool):
         raise ValueError(f"record_chunks must be true or false, got {c.record_chunks!r}")
-    if not is_int(c.videos) or c.videos < 0:
-        raise ValueError(f"--videos must be an int >= 0, got {c.videos!r}")
+    check_int(c.videos, "--videos", 0, MAX_EPISODES)
     if not c.tasks:
         raise ValueError("give at least one task (--tasks), or a policy that lists its tasks")
 

@@ -125,6 +125,47 @@ def test_a_damaged_manifest_is_refused_the_same_by_every_reader(run_copy, tmp_pa
     assert not [p for p in tmp_path.iterdir() if p.name != "run"], "nothing may be written beside it"
 
 
+RECOMMEND_TINY = [
+    "recommend",
+    *BASE[:4],
+    *BASE[6:8],
+    "--calibration-seeds",
+    "10",
+    "--confirm-seeds",
+    "0",
+    "--max-candidates",
+    "1",
+]
+
+
+@pytest.fixture(scope="module")
+def base_recommendation(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bounds_recommend") / "rec"
+    res = invoke([*RECOMMEND_TINY, "--out", out])
+    assert res.exit_code in (0, 3), res.output  # 3: no spec from one episode per solver, as it should
+    return out
+
+
+@pytest.mark.parametrize(
+    "reader",
+    [
+        pytest.param(lambda rec, tmp: [*RECOMMEND_TINY, "--out", rec], id="recommend-resume"),
+        pytest.param(lambda rec, tmp: ["report", "markdown", rec, "--out", tmp / "r.md"], id="recommend-report"),
+    ],
+)
+@pytest.mark.parametrize("damage, field, held", DAMAGE)
+def test_a_damaged_stage_manifest_is_refused_by_recommend(base_recommendation, tmp_path, reader, damage, field, held):
+    rec = Path(shutil.copytree(base_recommendation, tmp_path / "rec"))
+    manifest = rec / "confirm" / "reference" / "manifest.json"
+    edit_manifest(manifest.parent, damage)
+    before = snapshot(rec)
+    res = invoke(reader(rec, tmp_path))
+    line = one_error_line(res)
+    assert res.exit_code == 2, res.output
+    assert f"{manifest}: its '{field}' must be" in line and held in line, line
+    assert snapshot(rec) == before and not (tmp_path / "r.md").exists()
+
+
 def _as_version_1(m: dict) -> None:
     """What a manifest looked like before the format tag: no format, version, solvers, pin or protocol."""
     for key in ("format", "version", "solvers", "policy_pin"):

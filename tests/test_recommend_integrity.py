@@ -74,7 +74,7 @@ MANIFEST_EDITS = {
         lambda m: m["config"].update(max_steps=21),
         "holds a run with a different config (differs in: max_steps)",
     ),
-    "protocol": (lambda m: m["config"].update(protocol="paper"), "differs in: protocol"),
+    "protocol": (lambda m: m["config"].update(protocol="lerobot"), "differs in: protocol"),
     "seeds": (lambda m: m["config"].update(seeds=[0, 1]), "differs in: seeds"),
     "pin sha256": (lambda m: m["policy_pin"].update(sha256="0" * 64), "changed since the run in"),
     "pin location": (lambda m: m["policy_pin"].update(location="/nowhere/policy"), "which cannot be read now"),

@@ -15,8 +15,11 @@ Layout::
                              for committing large runs): read like it, never written (gunzip it to resume)
     .lock                    held (flock) by the run writing the directory; holds its pid
 
-Everything written is strict JSON (no NaN). Version-1 directories (before the format tag; solvers keyed by
-the user's spelling) read the same: their specs are canonicalised on the way in.
+Everything written is strict JSON (no NaN). Every reader gets the manifest through :func:`read_manifest`, which
+checks it against one schema (``probeflow_eval.run.manifest``: each field's type and shape, required or not, a
+known protocol) and refuses one that does not fit in one line naming the file and the field. Version-1
+directories (before the format tag; solvers keyed by the user's spelling) read the same: one upgrade step gives
+them the latest shape, their specs canonicalised on the way in.
 
 Records are read strictly: a line that is not a record of this run's config (a wrong type, ``"success":
 "false"``, a task, seed, episode or solver the manifest does not have) is damaged, named by file:line, moved

@@ -21,6 +21,7 @@ from test_outputs_integrity import invoke, refused
 
 from probeflow_eval import _io
 from probeflow_eval._io import OutputError
+from probeflow_eval.cli import EXIT_UNDECIDED
 from probeflow_eval.records import EpisodeRecord
 
 TASK = "reach-v3"
@@ -265,7 +266,8 @@ def recommended(checkpoint, tmp_path_factory) -> Path:
     """A finished tiny recommendation, every stage on disk (made once per module)."""
     out = tmp_path_factory.mktemp("links") / "rec"
     res = invoke("recommend", "--policy", checkpoint, *RECOMMEND, "--out", out)
-    assert res.exit_code == 0, res.output
+    # finished: an untrained policy on 2 episodes is no evidence, so the answer is "no spec" (exit 3)
+    assert res.exit_code == EXIT_UNDECIDED and "no spec" in res.output.splitlines()[-1], res.output
     for stage in ("timing", "record", "confirm/reference", "confirm/screened"):
         assert (out / stage / "manifest.json").is_file(), stage
     return out

@@ -307,6 +307,7 @@ def check_run(path: Path, config: RunConfig, pin: dict[str, Any] | None = None) 
     What resuming a run checks, for commands that read a finished run back instead of resuming it."""
     from probeflow_eval.policies import check_pin, pin_policy
 
+    _refuse_linked_members(path, config)  # a planted link is named as one, before anything is read through it
     stored = read_manifest(path)
     old = canonical_identity(stored["config"])
     new = config.identity()

@@ -380,6 +380,40 @@ def export_command(
     console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
 
+def run_flags(*, exclude: tuple[str, ...] = ()) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """The command takes every run setting (``RunConfig``'s fields, each declaring its flag, type, help and default
+    once, in run/config.py) but ``exclude`` as a flag, and receives them as one ``settings`` dict of raw values
+    (None: not given) for ``RunConfig.resolve``. A new run setting is a new field: every command using this gets it."""
+    import inspect
+    import typing
+
+    from probeflow_eval.run.config import run_settings
+
+    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
+        hints = typing.get_type_hints(fn)
+        own = [p for p in inspect.signature(fn).parameters.values() if p.name != "settings"]
+        arguments = [p for p in own if isinstance(p.default, typer.models.ArgumentInfo)]
+        flags = [
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=typer.Option(None, flag, help=text))
+            for name, flag, _, text in run_settings()
+            if name not in exclude
+        ]
+        params = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in arguments]
+        params += flags + [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own if p not in arguments]
+
+        @functools.wraps(fn)
+        def command(**kwargs: Any) -> Any:
+            settings = {p.name: kwargs.pop(p.name) for p in flags}
+            return fn(settings=settings, **kwargs)
+
+        command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+        kinds = {name: kind for name, _, kind, _ in run_settings()}
+        command.__annotations__ = {**hints, **{p.name: kinds[p.name] | None for p in flags}}
+        return command
+
+    return wrap
+
+
 def _run_option(name: str) -> object:
     """A ``run``/``sweep`` option with the flag and help its RunConfig field declares; None is "not given", so the
     field's default (shown in the help) is the only one."""
@@ -395,20 +429,9 @@ _BACKEND = typer.Option("local", "--backend", help="local (worker processes) or 
 
 @app.command("run")
 @boundary
+@run_flags()
 def run_command(
-    suite: str | None = _run_option("suite"),
-    tasks: str | None = _run_option("tasks"),
-    policy: str | None = _run_option("policy"),
-    solver: list[str] | None = _run_option("solvers"),
-    episodes: int | None = _run_option("episodes"),
-    seeds: str | None = _run_option("seeds"),
-    max_steps: int | None = _run_option("max_steps"),
-    n_action_steps: int | None = _run_option("n_action_steps"),
-    device: str | None = _run_option("device"),
-    videos: int | None = _run_option("videos"),
-    record_chunks: bool | None = _run_option("record_chunks"),
-    protocol: str | None = _run_option("protocol"),
-    batch: int | None = _run_option("batch"),
+    settings: dict[str, Any],
     config: Path | None = typer.Option(
         None,
         "--config",
@@ -422,22 +445,7 @@ def run_command(
     """Evaluate a policy under several solvers on the same seeded episodes; prints the paper-style table."""
     from probeflow_eval.run import RunConfig
 
-    given = dict(
-        suite=suite,
-        tasks=tasks,
-        policy=policy,
-        solvers=solver,
-        episodes=episodes,
-        seeds=seeds,
-        max_steps=max_steps,
-        n_action_steps=n_action_steps,
-        device=device,
-        videos=videos,
-        record_chunks=record_chunks,
-        protocol=protocol,
-        batch=batch,
-    )
-    run_config = RunConfig.from_manifest(config, given) if config is not None else RunConfig.resolve(**given)
+    run_config = RunConfig.from_manifest(config, settings) if config is not None else RunConfig.resolve(**settings)
     _execute(run_config, out, workers, backend)
 
 
@@ -456,20 +464,12 @@ def _base_help() -> str:
 
 @app.command("sweep")
 @boundary
+@run_flags(exclude=("solvers", "videos", "record_chunks"))
 def sweep_command(
+    settings: dict[str, Any],
     parameter: str = typer.Argument(..., help=_sweep_help()),
     values: str = typer.Option(..., "--values", help="comma-separated values, e.g. 0.001,0.002,0.004,0.008"),
     base: str | None = typer.Option(None, "--base", help=_base_help()),
-    suite: str | None = _run_option("suite"),
-    tasks: str | None = _run_option("tasks"),
-    policy: str | None = _run_option("policy"),
-    episodes: int | None = _run_option("episodes"),
-    seeds: str | None = _run_option("seeds"),
-    max_steps: int | None = _run_option("max_steps"),
-    n_action_steps: int | None = _run_option("n_action_steps"),
-    device: str | None = _run_option("device"),
-    protocol: str | None = _run_option("protocol"),
-    batch: int | None = _run_option("batch"),
     workers: int = _WORKERS,
     backend: str = _BACKEND,
     out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
@@ -478,20 +478,7 @@ def sweep_command(
     from probeflow_eval.run import RunConfig
     from probeflow_eval.run.config import sweep_solvers
 
-    solvers = sweep_solvers(parameter, values, base)
-    run_config = RunConfig.resolve(
-        suite=suite,
-        tasks=tasks,
-        policy=policy,
-        solvers=solvers,
-        episodes=episodes,
-        seeds=seeds,
-        max_steps=max_steps,
-        n_action_steps=n_action_steps,
-        device=device,
-        protocol=protocol,
-        batch=batch,
-    )
+    run_config = RunConfig.resolve(**settings, solvers=sweep_solvers(parameter, values, base))
     _execute(run_config, out or Path(f"runs/sweep_{parameter}"), workers, backend)
 
 

@@ -54,8 +54,24 @@ def check_number(
     return number
 
 
-def _field(default: Any, flag: str, help: str, **kwargs: Any) -> Any:
-    return dataclasses.field(default=default, metadata={"flag": flag, "help": help}, **kwargs)
+def _field(default: Any, flag: str, help: str, *, cli: Any = str, parse: Any = None, **kwargs: Any) -> Any:
+    """A run setting, declared once: its default, flag, help, the type its flag takes on the command line
+    (``cli``), and ``parse(raw, suite)`` turning a raw value (a comma list, a spec string) into the field's value.
+    ``RunConfig.resolve``, every command that takes run flags (``cli.run_flags``), the reproducing command line and
+    the manifest are derived from these; adding a setting is a field and its use."""
+    return dataclasses.field(
+        default=default, metadata={"flag": flag, "help": help, "cli": cli, "parse": parse}, **kwargs
+    )
+
+
+def _parse_tasks(raw: str | Sequence[str], suite: Any) -> tuple[str, ...]:
+    return tuple(suite.resolve(raw) if isinstance(raw, str) else raw)
+
+
+def _parse_solvers(raw: Sequence[str | SolverChoice], suite: Any) -> tuple[SolverChoice, ...]:
+    if isinstance(raw, str):
+        raise ValueError(f"solvers must be a list of solver specs, got the string {raw!r}")
+    return tuple(SolverChoice.parse(s) if isinstance(s, str) else s for s in raw)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +107,7 @@ class RunConfig:
         "--tasks",
         "comma-separated tasks or groups, or 'all' (default: the policy's "
         "tasks; all of the suite's for a language-conditioned policy)",
+        parse=_parse_tasks,
     )
     policy: str = _field(
         "",
@@ -102,19 +119,28 @@ class RunConfig:
         tuple(SolverChoice.parse(s) for s in DEFAULT_SOLVERS),
         "--solver",
         "solver spec, repeatable (default: the paper's set)",
+        cli=list[str],
+        parse=_parse_solvers,
     )
-    episodes: int = _field(10, "--episodes", "episodes per task per seed")
+    episodes: int = _field(10, "--episodes", "episodes per task per seed", cli=int)
     seeds: tuple[int, ...] = _field(
-        (), "--seeds", "comma-separated evaluation seeds (default: the protocol's; project 0-4, lerobot 1)"
+        (),
+        "--seeds",
+        "comma-separated evaluation seeds (default: the protocol's; project 0-4, lerobot 1)",
+        parse=lambda raw, _suite: _seeds(raw),
     )
     max_steps: int | None = _field(
-        None, "--max-steps", "env step limit per episode (default: the protocol's for the suite; MetaWorld 500)"
+        None,
+        "--max-steps",
+        "env step limit per episode (default: the protocol's for the suite; MetaWorld 500)",
+        cli=int,
     )
     batch: int = _field(
         1,
         "--batch",
         "episodes of a unit in flight per worker behind one batched policy call (same records for per-sample "
         "solvers; chunk ms become the batched call's); 1: one at a time, the paper's latency setting",
+        cli=int,
     )
     protocol: str = _field(
         "",
@@ -122,16 +148,19 @@ class RunConfig:
         "evaluation protocol: budgets, render size, image timing, instructions, seeds "
         "(`probeflow-eval protocols`; default: lerobot for a lerobot: checkpoint, else project)",
     )
-    n_action_steps: int | None = _field(None, "--n-action-steps", "actions executed per chunk (default: the policy's)")
+    n_action_steps: int | None = _field(
+        None, "--n-action-steps", "actions executed per chunk (default: the policy's)", cli=int
+    )
     device: str = _field("cpu", "--device", "torch device")
     videos: int = _field(
-        0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)"
+        0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)", cli=int
     )
     record_chunks: bool = _field(
         False,
         "--record-chunks",
         "store every chunk's encoder inputs and noise under chunks/, "
         "for offline replay (`probeflow-eval fidelity`, `calibrate`)",
+        cli=bool,
     )
 
     def __post_init__(self) -> None:
@@ -142,56 +171,23 @@ class RunConfig:
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def resolve(
-        cls,
-        *,
-        suite: str | None = None,
-        tasks: str | Sequence[str] | None = None,
-        policy: str | None = None,
-        solvers: Sequence[str | SolverChoice] | None = None,
-        episodes: int | None = None,
-        seeds: str | Sequence[int] | None = None,
-        max_steps: int | None = None,
-        n_action_steps: int | None = None,
-        device: str | None = None,
-        videos: int | None = None,
-        record_chunks: bool | None = None,
-        protocol: str | None = None,
-        batch: int | None = None,
-    ) -> RunConfig:
-        """Raw values as a user gives them (comma lists, spec strings) -> a checked config; None is "not given",
-        which takes the field's default.
+    def resolve(cls, **raw: Any) -> RunConfig:
+        """Raw values as a user gives them (comma lists, spec strings), by field name -> a checked config; None is
+        "not given", which takes the field's default. Each field's ``parse`` turns its raw value into the field's.
 
         ValueError (or FileNotFoundError for a missing policy) with one line saying what was expected.
         """
         from probeflow_eval.envs import get_suite
 
-        raw = dict(
-            suite=suite,
-            tasks=tasks,
-            policy=policy,
-            solvers=solvers,
-            episodes=episodes,
-            seeds=seeds,
-            max_steps=max_steps,
-            n_action_steps=n_action_steps,
-            device=device,
-            videos=videos,
-            record_chunks=record_chunks,
-            protocol=protocol,
-            batch=batch,
-        )
+        unknown = sorted(set(raw) - set(_DEFAULTS))
+        if unknown:
+            raise TypeError(f"RunConfig.resolve got unknown setting(s): {', '.join(unknown)}")
         given = {k: v for k, v in raw.items() if v is not None}
         _refuse_empty_names(given)
         suite_obj = get_suite(given.get("suite", _DEFAULTS["suite"]))  # an unknown suite is named before anything else
-        if isinstance(tasks, str):
-            given["tasks"] = suite_obj.resolve(tasks)
-        if "tasks" in given:
-            given["tasks"] = tuple(given["tasks"])
-        if "seeds" in given:
-            given["seeds"] = _seeds(seeds)
-        if "solvers" in given:
-            given["solvers"] = tuple(SolverChoice.parse(s) if isinstance(s, str) else s for s in given["solvers"])
+        for f in dataclasses.fields(cls):
+            if f.name in given and f.metadata["parse"] is not None:
+                given[f.name] = f.metadata["parse"](given[f.name], suite_obj)
         return cls(**given)
 
     @classmethod
@@ -355,6 +351,14 @@ def flag_help(name: str) -> tuple[str, str]:
     """(flag, help) of a RunConfig field, for the CLI; the help shows the field's default."""
     meta = {f.name: f.metadata for f in dataclasses.fields(RunConfig)}[name]
     return meta["flag"], with_default(meta["help"], _DEFAULTS[name])
+
+
+def run_settings() -> list[tuple[str, str, Any, str]]:
+    """Every run setting as the command line takes it: (field name, flag, the flag's type, help with its default),
+    in declaration order."""
+    return [
+        (f.name, *flag_help(f.name)[:1], f.metadata["cli"], flag_help(f.name)[1]) for f in dataclasses.fields(RunConfig)
+    ]
 
 
 def canonical_identity(config_json: dict[str, Any]) -> dict[str, Any]:

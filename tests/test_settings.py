@@ -1,0 +1,51 @@
+"""Each run setting is declared once, on its RunConfig field: the commands that take run flags, their help and
+defaults, ``RunConfig.resolve`` and the reproducing command line are derived from it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import typer
+
+from probeflow_eval.cli import app
+from probeflow_eval.run import RunConfig
+from probeflow_eval.run.config import run_settings
+
+FIELDS = [f.name for f in dataclasses.fields(RunConfig)]
+
+
+def _options(command: str) -> dict[str, object]:
+    click_command = typer.main.get_command(app).commands[command]
+    return {p.name: p for p in click_command.params}
+
+
+@pytest.mark.parametrize(("command", "excluded"), [("run", ()), ("sweep", ("solvers", "videos", "record_chunks"))])
+def test_a_command_takes_every_run_setting_with_the_flag_and_help_its_field_declares(command, excluded):
+    options = _options(command)
+    for name, flag, _, text in run_settings():
+        if name in excluded:
+            assert name not in options
+            continue
+        assert flag in options[name].opts, (command, name)
+        assert options[name].help == text and options[name].default is None  # None: "not given"
+
+
+def test_resolve_takes_exactly_the_fields_and_parses_each_raw_value_by_its_declaration():
+    assert [name for name, *_ in run_settings()] == FIELDS
+    config = RunConfig.resolve(tasks="reach-wall-v3", seeds="0,2", solvers=["euler:n=3"], episodes=2)
+    assert config.tasks == ("reach-wall-v3",) and config.seeds == (0, 2) and config.specs == ("euler:n=3",)
+    with pytest.raises(TypeError, match="unknown setting"):
+        RunConfig.resolve(episode=2)
+    with pytest.raises(ValueError, match="list of solver specs"):
+        RunConfig.resolve(solvers="euler:n=3")  # a string would be iterated by character
+
+
+def test_the_reproducing_command_names_every_setting_back():
+    config = RunConfig.resolve(
+        tasks="reach-wall-v3", seeds="3", solvers=["euler:n=3"], episodes=2, batch=2, n_action_steps=4
+    )
+    line = config.command("runs/x")
+    for name, flag, *_ in run_settings():
+        if name not in ("videos", "record_chunks"):  # off is no flag, as before they existed
+            assert flag in line, name

@@ -365,6 +365,9 @@ def canonical_identity(config_json: dict[str, Any]) -> dict[str, Any]:
     """A stored config with its solvers canonical (old manifests hold the user's spelling)."""
     out = dict(config_json)
     out.setdefault("protocol", "project")  # runs made before protocols were named ran under the project's settings
+    for name, default in _DEFAULTS.items():  # a setting added since the run was made: it ran at the default
+        if isinstance(default, (bool, int, float, str, type(None))):
+            out.setdefault(name, default)
     out["solvers"] = [canonical_spec(s) for s in config_json.get("solvers", [])]
     return out
 

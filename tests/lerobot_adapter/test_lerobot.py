@@ -6,6 +6,7 @@ what the adapter changes is who integrates the ODE, so ``euler:n=10`` must give 
 
 from __future__ import annotations
 
+import importlib
 import json
 import shutil
 
@@ -19,8 +20,9 @@ from lerobot_fixtures import KINDS, sizes  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from probeflow_eval._tree import take  # noqa: E402
-from probeflow_eval.cli import app  # noqa: E402
+from probeflow_eval.cli import EXIT_UNDECIDED, app  # noqa: E402
 from probeflow_eval.policies import describe_policy, load_policy, policies_dir  # noqa: E402
+from probeflow_eval.registry import Registry  # noqa: E402
 from probeflow_eval.solvers import make_solver  # noqa: E402
 
 SUITE = "libero_object"
@@ -258,7 +260,7 @@ def test_a_real_metaworld_episode_through_probeflow_eval_run(metaworld_smolvla, 
 
 
 @pytest.mark.sim
-def test_recommend_runs_a_lerobot_checkpoint_against_its_own_step_count(metaworld_smolvla, tmp_path):
+def test_recommend_runs_a_lerobot_checkpoint_against_its_own_step_count(metaworld_smolvla, tmp_path, monkeypatch):
     """``recommend`` on a LeRobot checkpoint: its saved num_steps is the reference, every stage runs, and the last
     line is the spec the decision names."""
     pytest.importorskip("metaworld")
@@ -266,9 +268,18 @@ def test_recommend_runs_a_lerobot_checkpoint_against_its_own_step_count(metaworl
     args = ["recommend", "--policy", f"lerobot:{metaworld_smolvla}", "--suite", "metaworld_mt50", "--tasks", "reach-v3"]
     args += ["--episodes", "1", "--max-steps", "16", "--calibration-seeds", "10", "--confirm-seeds", "0"]
     res = CliRunner().invoke(app, [*args, "--max-candidates", "1", "--out", str(out)])
-    assert res.exit_code == 0, res.output
+    # one episode of a random-weight checkpoint is no evidence: every stage runs, and the answer is "no spec"
+    assert res.exit_code == EXIT_UNDECIDED, res.output
     request = json.loads((out / "recommend.json").read_text())["config"]
     assert request["reference"] == "euler:n=10" and request["protocol"] == "lerobot"
+    decision = json.loads((out / "decision.json").read_text())
+    assert decision["chosen"] is None and decision["branch"] == "uninformative"
+    assert res.output.strip().splitlines()[-1].startswith("no spec: ")
+    # the objective's own rule on the same evidence (as if it could separate candidates): the spec is the last line
+    monkeypatch.setattr(importlib.import_module("probeflow_eval.recommend.decide"), "EVIDENCE_CHECKS", Registry("x"))
+    (out / "decision.json").unlink()
+    res = CliRunner().invoke(app, [*args, "--max-candidates", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
     decision = json.loads((out / "decision.json").read_text())
     assert res.output.strip().splitlines()[-1] == decision["chosen"]
     assert (out / "record" / "chunks").is_dir() and json.loads((out / "screen.json").read_text())["fit_chunks"] >= 2

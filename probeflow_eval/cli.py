@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # `python -m probeflow_eval.cli`: through the entry point, quiet before the imports below
-    from probeflow_eval.__main__ import main
+if __name__ == "__main__":  # `python -m probeflow_eval.cli` is `python -m probeflow_eval`: quiet before the imports
+    import runpy
 
-    raise SystemExit(main())
+    runpy.run_module("probeflow_eval", run_name="__main__", alter_sys=True)
+    raise SystemExit(0)
 
 import errno
 import functools

@@ -24,9 +24,9 @@ import torch
 
 from probeflow_eval._io import make_dir, write_bytes
 from probeflow_eval.records import EpisodeRecord, RecordKey
+from probeflow_eval.run.rundir import CHUNKS, warn
 
 FORMAT = "probeflow-chunks/1"
-CHUNKS = "chunks"
 
 
 def chunk_file(run_dir: Path, key: RecordKey) -> Path:
@@ -75,7 +75,6 @@ class ChunkSet:
 def with_chunks(run_dir: Path, records: Iterable[EpisodeRecord]) -> list[EpisodeRecord]:
     """The records that have a chunk file. Records of chunks that should have one and do not are warned about
     (a run recorded in part, files removed since); ValueError when no record has one."""
-    from probeflow_eval.run.rundir import warn
 
     present, missing = [], []
     for rec in records:

@@ -17,7 +17,7 @@ from typing import Any
 
 from probeflow_eval._checks import is_int
 from probeflow_eval._command import command_line, with_default
-from probeflow_eval.solvers import Solver, make_solver
+from probeflow_eval.solvers import Solver, canonical_spec, make_solver
 
 #: The paper's comparison set (Table I): fixed Euler 50/20/10/3, AB2-10, RK45 and ProbeFlow's defaults.
 DEFAULT_SOLVERS = ("euler:n=50", "euler:n=20", "euler:n=10", "euler:n=3", "ab2:n=10", "rk45", "probeflow")
@@ -370,14 +370,6 @@ def canonical_identity(config_json: dict[str, Any]) -> dict[str, Any]:
             out.setdefault(name, default)
     out["solvers"] = [canonical_spec(s) for s in config_json.get("solvers", [])]
     return out
-
-
-def canonical_spec(spec: str) -> str:
-    """``make_solver(spec).spec``, or ``spec`` itself for a stored spec this version no longer parses."""
-    try:
-        return make_solver(spec).spec
-    except ValueError:
-        return spec
 
 
 # ------------------------------------------------------------------ checks

@@ -129,7 +129,7 @@ def _upgrade(manifest: dict[str, Any], version: int) -> dict[str, Any]:
     """``manifest`` in the latest shape. A config that names no protocol ran under ``project`` (runs made before
     protocols were named); a version-1 manifest gets ``solvers``, keyed by the canonical spec of each label its
     user gave."""
-    from probeflow_eval.run.config import canonical_spec
+    from probeflow_eval.solvers import canonical_spec
 
     upgraded = {**manifest, "format": FORMAT, "config": {"protocol": "project", **manifest["config"]}}
     if version == 1 and "solvers" not in manifest:

@@ -60,6 +60,8 @@ MANIFEST, EPISODES, REJECTED, ERRORS, SUMMARY, LOCK = (
     ".lock",
 )
 ARCHIVED = EPISODES + ".gz"
+#: the folder of recorded chunk inputs (``run --record-chunks``; written and read by ``probeflow_eval.run.chunks``)
+CHUNKS = "chunks"
 #: every file a run directory may hold at its top level (what other commands must never write over)
 MEMBERS = (MANIFEST, EPISODES, ARCHIVED, REJECTED, ERRORS, SUMMARY, LOCK)
 
@@ -383,7 +385,6 @@ def _refuse_linked_members(path: Path, config: RunConfig) -> None:
     """A run directory someone handed over may hold links planted to redirect our writes: refuse it whole, before
     anything is written: its files, the folders below it the run writes into (``videos/``, ``chunks/<task>/``)
     and the files in those (their writers refuse a link planted later, too)."""
-    from probeflow_eval.run.chunks import CHUNKS
     from probeflow_eval.video import VIDEOS
 
     for name in MEMBERS:

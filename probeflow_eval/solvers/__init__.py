@@ -14,7 +14,14 @@ import line below.
 """
 
 from probeflow_eval.solvers._base import NonFiniteVelocityError, OptionInfo, Solver, SolverOutput, Velocity
-from probeflow_eval.solvers._registry import SOLVERS, list_solvers, make_solver, parse_spec, register_solver
+from probeflow_eval.solvers._registry import (
+    SOLVERS,
+    canonical_spec,
+    list_solvers,
+    make_solver,
+    parse_spec,
+    register_solver,
+)
 from probeflow_eval.solvers.ab2 import AB2Solver
 from probeflow_eval.solvers.dense_jump import DenseJumpSolver
 from probeflow_eval.solvers.dpmpp2m import DPMSolverPP2MSolver
@@ -49,6 +56,7 @@ __all__ = [
     "SolverOutput",
     "UniPCSolver",
     "Velocity",
+    "canonical_spec",
     "list_solvers",
     "make_solver",
     "parse_spec",

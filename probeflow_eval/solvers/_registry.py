@@ -67,3 +67,12 @@ def make_solver(spec: str, **options: Any) -> Solver:
             raise ValueError(msg + (f" (did you mean {close[0]!r}?)" if close else ""))
         values[key] = coerce_option(name, infos[key], value)
     return cls(**values)
+
+
+def canonical_spec(spec: str) -> str:
+    """``make_solver(spec).spec`` (the key of stored results), or ``spec`` itself for a stored spec this version no
+    longer parses."""
+    try:
+        return make_solver(spec).spec
+    except ValueError:
+        return spec

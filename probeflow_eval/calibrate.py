@@ -10,7 +10,8 @@ The statistic is the mean chunk error or its 95th percentile (``--statistic p95`
 chunks are). The pick is then measured on the held-out seeds next to fixed Euler picked by the same rule.
 Families: ``euler`` (n), ``probeflow`` (epsilon, on a ``--base`` spec), ``probe_table`` (a monotone S -> N
 table fitted per S band: each band's N is the fewest Euler steps that bring 95 % of its chunks within a
-tolerance, for a grid of tolerances), ``ab2``, ``heun``, ``midpoint``, ``rk4`` (n) and ``dense_jump`` (n and t_jump).
+tolerance, for a grid of tolerances), ``ab2``, ``heun``, ``midpoint``, ``rk4``, ``dpmpp2m``, ``unipc`` (n) and
+``dense_jump`` (n and t_jump).
 """
 
 from __future__ import annotations
@@ -111,6 +112,9 @@ def _steps_of(name: str, steps: range) -> Family:
 FAMILIES.register("heun")(_steps_of("heun", range(1, 11)))  # 2 NFE per step
 FAMILIES.register("midpoint")(_steps_of("midpoint", range(1, 11)))
 FAMILIES.register("rk4")(_steps_of("rk4", range(1, 6)))  # 4 NFE per step
+# the multistep solvers of diffusion models, on the flow: n NFE (on a flow they equal Euler-n for n <= 3 / n = 2)
+FAMILIES.register("dpmpp2m")(_steps_of("dpmpp2m", range(2, 21)))
+FAMILIES.register("unipc")(_steps_of("unipc", range(2, 21)))
 
 
 @FAMILIES.register("dense_jump")

@@ -35,6 +35,8 @@ SCREENED = (
     ("heun", ""),
     ("midpoint", ""),
     ("rk4", ""),
+    ("dpmpp2m", ""),
+    ("unipc", ""),
 )
 #: Not screened: ``rk45`` (its step control spends 80-110 NFE per chunk on the bundled policies, never a cheap
 #: answer) and ``schedule`` (a free time grid: no one setting to tune; ``dense_jump`` is its tuned form).

@@ -381,10 +381,13 @@ def export_command(
     console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")
 
 
-def run_flags(*, exclude: tuple[str, ...] = ()) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+def run_flags(
+    *, exclude: tuple[str, ...] = (), only: tuple[str, ...] | None = None
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """The command takes every run setting (``RunConfig``'s fields, each declaring its flag, type, help and default
-    once, in run/config.py) but ``exclude`` as a flag, and receives them as one ``settings`` dict of raw values
-    (None: not given) for ``RunConfig.resolve``. A new run setting is a new field: every command using this gets it."""
+    once, in run/config.py) but ``exclude`` (or just those in ``only``) as a flag, and receives them as one
+    ``settings`` dict of raw values (None: not given). A new run setting is a new field: every command using this
+    gets it."""
     import inspect
     import typing
 
@@ -397,7 +400,7 @@ def run_flags(*, exclude: tuple[str, ...] = ()) -> Callable[[Callable[..., Any]]
         flags = [
             inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=typer.Option(None, flag, help=text))
             for name, flag, _, text in run_settings()
-            if name not in exclude
+            if name not in exclude and (only is None or name in only)
         ]
         params = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in arguments]
         params += flags + [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own if p not in arguments]
@@ -623,12 +626,23 @@ def calibrate_command(
     typer.echo(markdown(result) + "\n\n" + result.chosen.spec)
 
 
+def _recommend_default(name: str) -> str:
+    from probeflow_eval._command import with_default
+    from probeflow_eval.recommend import config as recommend_config
+
+    text, default = {
+        "calibration_seeds": ("seeds whose chunks the offline screen replays", recommend_config.CALIBRATION_SEEDS),
+        "confirm_seeds": ("fresh seeds of the closed-loop confirmation", recommend_config.CONFIRM_SEEDS),
+        "max_candidates": ("screened settings confirmed closed loop, at most", recommend_config.MAX_CANDIDATES),
+    }[name]
+    return with_default(text, default)
+
+
 @app.command("recommend")
 @boundary
+@run_flags(only=("policy", "suite", "tasks", "episodes", "max_steps", "protocol"))
 def recommend_command(
-    policy: str | None = _run_option("policy"),
-    suite: str | None = _run_option("suite"),
-    tasks: str | None = _run_option("tasks"),
+    settings: dict[str, Any],
     match: str | None = typer.Option(
         None,
         "--match",
@@ -643,17 +657,10 @@ def recommend_command(
         None, "--reference", help="with a budget: the reference to reach (default: as for --match)"
     ),
     calibration_seeds: str | None = typer.Option(
-        None, "--calibration-seeds", help="seeds whose chunks the offline screen replays \\[default: 10,11]"
+        None, "--calibration-seeds", help=_recommend_default("calibration_seeds")
     ),
-    confirm_seeds: str | None = typer.Option(
-        None, "--confirm-seeds", help="fresh seeds of the closed-loop confirmation \\[default: 0,1,2]"
-    ),
-    episodes: int | None = _run_option("episodes"),
-    max_steps: int | None = _run_option("max_steps"),
-    protocol: str | None = _run_option("protocol"),
-    max_candidates: int | None = typer.Option(
-        None, "--max-candidates", help="screened settings confirmed closed loop, at most \\[default: 4]"
-    ),
+    confirm_seeds: str | None = typer.Option(None, "--confirm-seeds", help=_recommend_default("confirm_seeds")),
+    max_candidates: int | None = typer.Option(None, "--max-candidates", help=_recommend_default("max_candidates")),
     quick: bool = typer.Option(
         False,
         "--quick",
@@ -671,18 +678,13 @@ def recommend_command(
 
     make_backend("local", workers)
     config = RecommendConfig.resolve(
-        policy=policy,
-        suite=suite,
-        tasks=tasks,
+        **settings,
         match=match,
         reference=reference,
         nfe_budget=nfe_budget,
         ms_budget=ms_budget,
         calibration_seeds=calibration_seeds,
         confirm_seeds=confirm_seeds,
-        episodes=episodes,
-        max_steps=max_steps,
-        protocol=protocol,
         max_candidates=max_candidates,
         quick=quick,
     )

@@ -20,7 +20,17 @@ def _options(command: str) -> dict[str, object]:
     return {p.name: p for p in click_command.params}
 
 
-@pytest.mark.parametrize(("command", "excluded"), [("run", ()), ("sweep", ("solvers", "videos", "record_chunks"))])
+RECOMMENDED = ("policy", "suite", "tasks", "episodes", "max_steps", "protocol")  # what recommend takes of a run
+
+
+@pytest.mark.parametrize(
+    ("command", "excluded"),
+    [
+        ("run", ()),
+        ("sweep", ("solvers", "videos", "record_chunks")),
+        ("recommend", tuple(f for f in FIELDS if f not in RECOMMENDED)),
+    ],
+)
 def test_a_command_takes_every_run_setting_with_the_flag_and_help_its_field_declares(command, excluded):
     options = _options(command)
     for name, flag, _, text in run_settings():

@@ -14,6 +14,8 @@ from probeflow_eval.solvers import make_solver
 DEFAULT_REFERENCE = "euler:n=50"
 #: Calibration seeds (chunks for the offline screen) and confirmation seeds (the closed loop): never the same.
 CALIBRATION_SEEDS, CONFIRM_SEEDS = (10, 11), (0, 1, 2)
+#: shortlisted settings confirmed closed loop, at most (``--max-candidates``)
+MAX_CANDIDATES = 4
 #: ``--quick``: a smoke answer in minutes (these replace the defaults; flags given still win).
 QUICK = {"tasks": 2, "episodes": 3, "calibration_seeds": (10,), "confirm_seeds": (0,)}
 
@@ -32,7 +34,7 @@ class RecommendConfig:
     episodes: int
     max_steps: int
     protocol: str
-    max_candidates: int = 4
+    max_candidates: int = MAX_CANDIDATES
     quick: bool = False
 
     @classmethod
@@ -83,7 +85,7 @@ class RecommendConfig:
                 f"--calibration-seeds {','.join(map(str, calibration))} and --confirm-seeds "
                 f"{','.join(map(str, confirm))} overlap: the closed loop must run on seeds the screen did not see"
             )
-        limit = 4 if max_candidates is None else max_candidates
+        limit = MAX_CANDIDATES if max_candidates is None else max_candidates
         if not 0 <= limit <= 16:
             raise ValueError(f"--max-candidates must be in 0..16, got {limit}")
         return cls(

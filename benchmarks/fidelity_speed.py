@@ -27,7 +27,7 @@ SOLVERS = [
 
 
 def main() -> None:
-    from probeflow_eval.fidelity import euler_errors, fidelity, load_replay
+    from probeflow_eval.offline.fidelity import euler_errors, fidelity, load_replay
     from probeflow_eval.policies import set_single_thread
     from probeflow_eval.solvers import make_solver
 

@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
+from probeflow_eval.demos.experts import make_expert
 from probeflow_eval.envs import get_suite, make_env
-from probeflow_eval.experts import make_expert
 
 
 def rollout(env, style: str, modes: list[int], seed: int) -> bool:

@@ -21,7 +21,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from probeflow_eval._progress import console
+from probeflow_eval.core._progress import console
 
 app = typer.Typer(
     name="probeflow-eval",
@@ -149,7 +149,7 @@ def solvers_command() -> None:
 def protocols_command() -> None:
     """List the evaluation protocols (`run --protocol NAME`): budgets per suite, render size, image timing,
     instructions, default seeds; then where each is read from and what it does not reproduce."""
-    from probeflow_eval.protocols import get_protocol, list_protocols, protocols_markdown
+    from probeflow_eval.envs.protocols import get_protocol, list_protocols, protocols_markdown
 
     typer.echo(protocols_markdown() + "\n")
     for name in list_protocols():
@@ -163,8 +163,8 @@ def _train_option(name: str, text: str) -> Any:
     """A ``train`` option ``--name``: None is "not given", and the help shows TrainConfig's default for ``name``."""
     import dataclasses
 
-    from probeflow_eval._command import with_default
-    from probeflow_eval.policies import TrainConfig
+    from probeflow_eval.core._command import with_default
+    from probeflow_eval.demos.train import TrainConfig
 
     default = {f.name: f.default for f in dataclasses.fields(TrainConfig)}[name]
     return typer.Option(None, "--" + name.replace("_", "-"), help=with_default(text, default).strip())
@@ -207,7 +207,8 @@ def train_command(
         raise ValueError(f"--threads must be >= 1, got {threads}")
     import torch
 
-    from probeflow_eval.policies import TrainConfig, set_single_thread, train_policy
+    from probeflow_eval.demos.train import TrainConfig, train_policy
+    from probeflow_eval.policies import set_single_thread
 
     if threads == 1:
         set_single_thread()
@@ -245,8 +246,8 @@ def train_command(
 
 def _collect_option(name: str, flag: str, text: str) -> Any:
     """A ``collect`` option: None is "not given", and the help shows CollectConfig's default for field ``name``."""
-    from probeflow_eval._command import with_default
-    from probeflow_eval.collect import _COLLECT_DEFAULTS
+    from probeflow_eval.core._command import with_default
+    from probeflow_eval.demos.collect import _COLLECT_DEFAULTS
 
     return typer.Option(None, flag, help=with_default(text, _COLLECT_DEFAULTS[name]))
 
@@ -288,7 +289,7 @@ def collect_command(
     """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json).
 
     Ctrl-C or SIGTERM stops it within seconds (exit 130 / 143), keeping the tasks already written."""
-    from probeflow_eval.collect import CollectConfig, CollectInterrupted, collect
+    from probeflow_eval.demos.collect import CollectConfig, CollectInterrupted, collect
 
     config = CollectConfig.resolve(
         tasks,
@@ -327,14 +328,14 @@ def report_markdown_command(
 ) -> None:
     """Paper-style tables (and plots, with the `plots` extra) from stored results only; of a `recommend` output
     directory, its whole story (offline screen, closed-loop evidence, the decision)."""
-    from probeflow_eval.report import write_markdown
+    from probeflow_eval.report.markdown import write_markdown
 
     if len(runs) == 1 and (runs[0] / "recommend.json").is_file():
         from probeflow_eval.recommend.report import write_report
 
         if fidelity is not None or title is not None:
             raise ValueError("a recommend directory's report takes no --fidelity or --title (it has its own)")
-        from probeflow_eval._command import command_line
+        from probeflow_eval.core._command import command_line
 
         line = command_line("report markdown", [("--out", out)], [runs[0]])
         typer.echo(f"wrote {write_report(runs[0], out, overwrite=overwrite, command=line)}")
@@ -355,7 +356,7 @@ def report_experts_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a file already at --out"),
 ) -> None:
     """Expert success per task, and per mode for multimodal styles, from stored demonstrations."""
-    from probeflow_eval.report import expert_table, write_experts
+    from probeflow_eval.report.markdown import expert_table, write_experts
 
     if out is None:
         typer.echo(expert_table(list(data)))
@@ -460,7 +461,7 @@ def _sweep_help() -> str:
 
 
 def _base_help() -> str:
-    from probeflow_eval._command import with_default
+    from probeflow_eval.core._command import with_default
     from probeflow_eval.run.config import SWEEP_BASE
 
     return with_default("the ProbeFlow spec the values are set on", SWEEP_BASE)
@@ -491,8 +492,8 @@ def _execute(config: Any, out: Path, workers: int, backend: str) -> None:
 
     Episodes that stopped on machine errors: the table of the outcomes, then one line and exit 1.
     """
+    from probeflow_eval.results.tables import markdown_table, per_task_table
     from probeflow_eval.run import RunErrors, RunInterrupted, evaluate, make_backend
-    from probeflow_eval.tables import markdown_table, per_task_table
 
     make_backend(backend, workers)  # refused here, before the run directory exists
     typer.echo(config.header())
@@ -530,9 +531,9 @@ def _throughput_line(out: Path) -> str:
 
 def _replay_option(cls_name: str, name: str, flag: str, text: str) -> Any:
     """A ``fidelity``/``calibrate`` option: None is "not given", and the help shows the default of field ``name``
-    of ``replay_config.<cls_name>``."""
-    from probeflow_eval import replay_config
-    from probeflow_eval._command import with_default
+    of ``probeflow_eval.offline.config.<cls_name>``."""
+    from probeflow_eval.core._command import with_default
+    from probeflow_eval.offline import config as replay_config
 
     default = replay_config.default_of(getattr(replay_config, cls_name), name)
     return typer.Option(None, flag, help=with_default(text, default))
@@ -560,8 +561,8 @@ def fidelity_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="replace files already at --out"),
 ) -> None:
     """Replay recorded chunks under any solvers, offline: error against a reference, NFE, ms, the Euler oracle."""
-    from probeflow_eval.fidelity import check_report, markdown, write_report
-    from probeflow_eval.replay_config import FidelityConfig
+    from probeflow_eval.offline.config import FidelityConfig
+    from probeflow_eval.offline.fidelity import check_report, markdown, write_report
 
     if out is not None:
         check_report(run, out, overwrite)  # before the replay, which can take minutes
@@ -607,8 +608,8 @@ def calibrate_command(
     recorded_under: str | None = typer.Option(None, "--recorded-under", help="only chunks recorded under this solver"),
 ) -> None:
     """Pick a schedule's setting on recorded chunks of some seeds, check it on the others; the last line is the spec."""
-    from probeflow_eval.calibrate import markdown
-    from probeflow_eval.replay_config import CalibrateConfig
+    from probeflow_eval.offline.calibrate import markdown
+    from probeflow_eval.offline.config import CalibrateConfig
 
     config = CalibrateConfig.resolve(
         run,
@@ -627,7 +628,7 @@ def calibrate_command(
 
 
 def _recommend_default(name: str) -> str:
-    from probeflow_eval._command import with_default
+    from probeflow_eval.core._command import with_default
     from probeflow_eval.recommend import config as recommend_config
 
     text, default = {

@@ -8,10 +8,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from probeflow_eval.aggregate import euler_steps, expert_success, group_summaries, solver_family, summarize, wilson
-from probeflow_eval.data import TaskDemos
-from probeflow_eval.records import EpisodeRecord
-from probeflow_eval.tables import expert_success_table, group_table, markdown_table, per_task_table
+from probeflow_eval.demos.data import TaskDemos
+from probeflow_eval.results.aggregate import (
+    euler_steps,
+    expert_success,
+    group_summaries,
+    solver_family,
+    summarize,
+    wilson,
+)
+from probeflow_eval.results.records import EpisodeRecord
+from probeflow_eval.results.tables import expert_success_table, group_table, markdown_table, per_task_table
 
 
 def record(

@@ -139,7 +139,7 @@ def test_a_batch_out_of_range_is_refused(tmp_path):
 
 
 def test_a_report_refuses_to_mix_batch_1_and_batched_latencies():
-    from probeflow_eval.tables import latency_label
+    from probeflow_eval.results.tables import latency_label
 
     class S:
         def __init__(self, batch):

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from probeflow_eval.data import TaskDemos, load_dataset, write_meta, write_task_demos
+from probeflow_eval.demos.data import TaskDemos, load_dataset, write_meta, write_task_demos
 
 
 def small_demos(task="toy") -> TaskDemos:
@@ -48,7 +48,7 @@ def test_load_rejects_what_is_not_a_dataset(tmp_path):
 @pytest.mark.sim
 def test_via_point_modes_detour_to_opposite_sides_and_succeed(tmp_path):
     pytest.importorskip("metaworld")
-    from probeflow_eval.collect import CollectConfig, collect
+    from probeflow_eval.demos.collect import CollectConfig, collect
 
     config = CollectConfig("metaworld_mt50", ("reach-v3", "push-v3"), episodes=4, style="via_point")
     rates = collect(config, tmp_path, progress=False)
@@ -70,7 +70,7 @@ def test_via_point_modes_detour_to_opposite_sides_and_succeed(tmp_path):
 
 
 def test_collect_config_checks_input():
-    from probeflow_eval.collect import CollectConfig
+    from probeflow_eval.demos.collect import CollectConfig
 
     with pytest.raises(ValueError, match=r"episodes must be an int in 1..1000, got 0"):
         CollectConfig("metaworld_mt50", ("reach-v3",), episodes=0)
@@ -83,8 +83,8 @@ def test_collect_config_checks_input():
 def test_wall_detour_modes_succeed_and_their_average_hits_the_wall(task):
     """The benchmark's multimodality: both routes work, the mean of the two experts' actions never does."""
     pytest.importorskip("metaworld")
+    from probeflow_eval.demos.experts import make_expert
     from probeflow_eval.envs import make_env
-    from probeflow_eval.experts import make_expert
 
     env = make_env("metaworld_mt50", task, max_episode_steps=300)
 
@@ -109,7 +109,7 @@ def test_wall_detour_modes_succeed_and_their_average_hits_the_wall(task):
 def test_wall_detour_rejects_tasks_without_the_wall():
     from types import SimpleNamespace
 
-    from probeflow_eval.experts import make_expert
+    from probeflow_eval.demos.experts import make_expert
 
     env = SimpleNamespace(unwrapped=SimpleNamespace(suite="metaworld_mt50", task="reach-v3"))  # what it reads
     with pytest.raises(ValueError, match="supports the tasks reach-wall-v3, pick-place-wall-v3, got 'reach-v3'"):
@@ -119,7 +119,7 @@ def test_wall_detour_rejects_tasks_without_the_wall():
 def test_experts_take_keyword_settings():
     from types import SimpleNamespace
 
-    from probeflow_eval.experts import make_expert
+    from probeflow_eval.demos.experts import make_expert
 
     env = SimpleNamespace(unwrapped=SimpleNamespace(suite="metaworld_mt50", task="reach-wall-v3"))
     expert = make_expert("wall_detour", env, margin=0.2, height=0.05)
@@ -128,13 +128,13 @@ def test_experts_take_keyword_settings():
     with pytest.raises(TypeError, match="margn"):
         make_expert("wall_detour", env, margn=0.2)
     with pytest.raises(ValueError, match="MetaWorld's scripted experts take no settings, got gain"):
-        from probeflow_eval.experts import base_expert
+        from probeflow_eval.demos.experts import base_expert
 
         base_expert(env, gain=2.0)
 
 
 def test_multimodal_experts_show_every_scene_in_every_mode():
-    from probeflow_eval.collect import CollectConfig, env_seed
+    from probeflow_eval.demos.collect import CollectConfig, env_seed
 
     config = CollectConfig("metaworld_mt50", ("reach-wall-v3",), episodes=6, style="wall_detour")
     assert [env_seed(config, e, n_modes=2) for e in range(6)] == [100_000, 100_000, 100_001, 100_001, 100_002, 100_002]
@@ -142,7 +142,7 @@ def test_multimodal_experts_show_every_scene_in_every_mode():
 
 
 def test_first_scene_moves_demos_off_the_evaluation_scenes():
-    from probeflow_eval.collect import CollectConfig, env_seed
+    from probeflow_eval.demos.collect import CollectConfig, env_seed
 
     config = CollectConfig("libero_object", ("t",), episodes=4, style="scripted", first_scene=10)
     assert [env_seed(config, e) % 50 for e in range(4)] == [10, 11, 12, 13]  # LIBERO: init state = seed % 50
@@ -171,7 +171,7 @@ def test_expert_table_counts_success_per_task_and_mode(tmp_path):
 @pytest.mark.sim
 def test_parallel_collection_gives_the_same_dataset(tmp_path):
     pytest.importorskip("metaworld")
-    from probeflow_eval.collect import CollectConfig, collect
+    from probeflow_eval.demos.collect import CollectConfig, collect
 
     config = CollectConfig(
         "metaworld_mt50", ("reach-v3", "push-v3"), episodes=2, style="scripted", max_episode_steps=60
@@ -192,7 +192,7 @@ def test_parallel_collection_gives_the_same_dataset(tmp_path):
 @pytest.mark.slow  # a LIBERO build: 4.5-5.3 s on 2 CPU cores
 def test_collection_records_the_state_layout_where_the_env_names_it(tmp_path):
     pytest.importorskip("libero")
-    from probeflow_eval.collect import CollectConfig, collect
+    from probeflow_eval.demos.collect import CollectConfig, collect
     from probeflow_eval.envs.libero import TASKS
 
     task = TASKS["libero_object"][0]

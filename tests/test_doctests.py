@@ -16,7 +16,7 @@ import probeflow_eval
 
 PACKAGE = Path(probeflow_eval.__file__).parent
 #: modules whose examples build a LIBERO scene (several seconds each)
-SLOW = {"probeflow_eval.experts.libero"}
+SLOW = {"probeflow_eval.demos.experts.libero"}
 
 
 def _modules_with_examples() -> list[str]:

@@ -1,4 +1,4 @@
-"""The scripted LIBERO pick-and-place expert (probeflow_eval.experts.libero)."""
+"""The scripted LIBERO pick-and-place expert (probeflow_eval.demos.experts.libero)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from probeflow_eval.demos.experts.libero import LiberoPickPlaceExpert, make_libero_expert
 from probeflow_eval.envs.libero import TASKS
-from probeflow_eval.experts.libero import LiberoPickPlaceExpert, make_libero_expert
 
 PROPRIO = [("robot0_eef_pos", 3), ("robot0_eef_axis_angle", 3), ("robot0_gripper_qpos", 2)]
 
@@ -37,8 +37,8 @@ def _run(env, expert, seed: int, reset_expert: bool = True, phases: list | None 
 @pytest.mark.slow
 def test_expert_solves_two_libero_object_tasks(monkeypatch):
     pytest.importorskip("libero")
+    from probeflow_eval.demos.experts import BASE_EXPERTS, make_expert
     from probeflow_eval.envs import make_env
-    from probeflow_eval.experts import BASE_EXPERTS, make_expert
 
     # a flat box next to a can, and a tall bottle: the two cases the gripper opening and hover height are for
     task = TASKS["libero_object"][1]  # cream cheese
@@ -84,7 +84,7 @@ def test_object_missing_from_layout_is_a_value_error():
 
 
 def test_base_expert_reads_task_and_layout_off_the_env():
-    from probeflow_eval.experts import base_expert
+    from probeflow_eval.demos.experts import base_expert
 
     task = TASKS["libero_object"][4]  # ketchup
     layout = [*PROPRIO, ("basket_1_pos", 3), ("ketchup_1_pos", 3)]
@@ -99,8 +99,8 @@ def test_base_expert_reads_task_and_layout_off_the_env():
 def test_bowl_rim_modes_succeed_and_their_average_grips_air():
     """LIBERO's multimodality: either end of the rim works, the mean of the two experts grips the bowl's centre."""
     pytest.importorskip("libero")
+    from probeflow_eval.demos.experts import make_expert
     from probeflow_eval.envs import make_env
-    from probeflow_eval.experts import make_expert
 
     task = TASKS["libero_spatial"][0]
     env = make_env("libero_spatial", task, seed=0)
@@ -142,8 +142,8 @@ def test_bowl_in_the_drawer_needs_the_turned_hand():
     """libero_spatial task 4: both rim ends work with the hand turned 65 deg about z; unturned, the fingers land
     on the drawer's front panel and the bowl stays put."""
     pytest.importorskip("libero")
+    from probeflow_eval.demos.experts.libero import TASK_SETTINGS
     from probeflow_eval.envs import make_env
-    from probeflow_eval.experts.libero import TASK_SETTINGS
 
     task = TASKS["libero_spatial"][4]
     assert TASK_SETTINGS[task]["yaw_deg"] == 65.0
@@ -172,7 +172,7 @@ def test_bowl_in_the_drawer_needs_the_turned_hand():
 
 
 def test_yaw_error_is_the_turn_still_to_go():
-    from probeflow_eval.experts.libero import _rotation
+    from probeflow_eval.demos.experts.libero import _rotation
 
     layout = [*PROPRIO, ("akita_black_bowl_1_pos", 3), ("plate_1_pos", 3)]
     expert = LiberoPickPlaceExpert(layout, "akita_black_bowl_1", "plate_1", kind="bowl", yaw_deg=65.0)
@@ -204,7 +204,7 @@ def _slice(layout, obj):
 
 def test_bowl_rim_builds_one_base_expert_per_rim_end():
     pytest.importorskip("libero")  # the bowl and the plate come from the task's BDDL goal
-    from probeflow_eval.experts import make_expert
+    from probeflow_eval.demos.experts import make_expert
 
     task = TASKS["libero_spatial"][0]
     layout = [*PROPRIO, ("akita_black_bowl_1_pos", 3), ("akita_black_bowl_2_pos", 3), ("plate_1_pos", 3)]
@@ -218,7 +218,7 @@ def test_bowl_rim_builds_one_base_expert_per_rim_end():
 
 
 def test_bowl_rim_needs_a_bowl_expert_and_a_valid_side():
-    from probeflow_eval.experts import make_expert
+    from probeflow_eval.demos.experts import make_expert
 
     layout = [*PROPRIO, ("basket_1_pos", 3), ("ketchup_1_pos", 3)]
     with pytest.raises(ValueError, match="needs a bowl-picking LIBERO expert"):
@@ -244,9 +244,9 @@ def test_goals_the_expert_has_no_primitive_for_are_named():
 def test_two_pick_and_places_in_a_row_solve_a_libero_10_task():
     """libero_10 "put both the alphabet soup and the tomato sauce in the basket": a sequence of two experts."""
     pytest.importorskip("libero")
+    from probeflow_eval.demos.experts import make_expert
+    from probeflow_eval.demos.experts.libero import LiberoSequenceExpert
     from probeflow_eval.envs import make_env
-    from probeflow_eval.experts import make_expert
-    from probeflow_eval.experts.libero import LiberoSequenceExpert
 
     task = TASKS["libero_10"][0]
     env = make_env("libero_10", task, seed=0)

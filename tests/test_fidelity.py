@@ -10,12 +10,12 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from probeflow_eval.aggregate import baselines, mcnemar_exact, paired, summarize, verdict
-from probeflow_eval.calibrate import fit_table
 from probeflow_eval.cli import app
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.offline.calibrate import fit_table
+from probeflow_eval.results.aggregate import baselines, mcnemar_exact, paired, summarize, verdict
+from probeflow_eval.results.records import EpisodeRecord
+from probeflow_eval.results.tables import verdict_text
 from probeflow_eval.solvers import make_solver
-from probeflow_eval.tables import verdict_text
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +48,8 @@ def recorded(checkpoint, tmp_path_factory):
 
 @pytest.mark.sim
 def test_recorded_chunks_replay_the_run_exactly(recorded, checkpoint):
-    from probeflow_eval import _tree
-    from probeflow_eval.fidelity import load_replay
+    from probeflow_eval.core import _tree
+    from probeflow_eval.offline.fidelity import load_replay
 
     spec = "probeflow:epsilon=1e-06,n_max=20"
     replay, _ = load_replay(recorded, source_solver=spec)
@@ -229,7 +229,7 @@ def test_the_verdict_when_fixed_euler_wins_or_is_missing():
 
 
 def test_spearman():
-    from probeflow_eval.aggregate import spearman
+    from probeflow_eval.results.aggregate import spearman
 
     assert spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
     assert spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)

@@ -116,7 +116,7 @@ def test_unreadable_weights_and_an_unusable_device_are_refused_with_nothing_writ
 def test_error_records_are_in_no_rate_exit_1_and_are_rerun_on_resume(checkpoint, finished, tmp_path):
     """What a fault leaves (a write that failed, a worker that died twice): an error record. The table counts it
     apart, the run exits 1, and resuming reruns that episode to the record an unfaulted run has."""
-    from probeflow_eval.records import EpisodeRecord
+    from probeflow_eval.results.records import EpisodeRecord
     from probeflow_eval.run.rundir import read_run
 
     reference = outcomes(finished)
@@ -131,14 +131,14 @@ def test_error_records_are_in_no_rate_exit_1_and_are_rerun_on_resume(checkpoint,
         solver=victim["solver"],
         error="OSError: [Errno 28] No space left on device",
     )
-    from probeflow_eval._json import dumps
+    from probeflow_eval.core._json import dumps
 
     path.write_text("\n".join([dumps(error.to_json()), *lines[1:]]) + "\n")
     res = invoke(["report", "markdown", finished, "--out", tmp_path / "r.md"])
     assert res.exit_code == 0, res.output
     _, records = read_run(finished)
-    from probeflow_eval.aggregate import summarize
-    from probeflow_eval.tables import markdown_table
+    from probeflow_eval.results.aggregate import summarize
+    from probeflow_eval.results.tables import markdown_table
 
     summary = {s.solver: s for s in summarize(records)}[victim["solver"]]
     assert (summary.episodes, summary.errors) == (1, 1)  # one outcome left; the error counts in no rate
@@ -191,7 +191,7 @@ def test_a_run_directory_whose_members_are_links_is_refused(checkpoint, finished
 
 
 def test_the_safe_writer_never_writes_through_a_link_or_leaves_a_temp_file(tmp_path):
-    from probeflow_eval._io import OutputError, open_append, write_text
+    from probeflow_eval.core._io import OutputError, open_append, write_text
 
     victim = tmp_path / "victim.txt"
     victim.write_text("precious\n")
@@ -321,7 +321,7 @@ def test_an_absurd_step_count_is_refused_with_its_bound(checkpoint, tmp_path):
 def test_a_stop_request_cancels_a_solve_between_velocity_calls(checkpoint):
     import numpy as np
 
-    from probeflow_eval.errors import Cancelled
+    from probeflow_eval.core.errors import Cancelled
     from probeflow_eval.policies import load_policy
 
     policy = load_policy(checkpoint, solver="euler:n=1000")

@@ -3,7 +3,7 @@
 A run directory with ``chunks/<task>`` or ``videos`` a link, a recommendation with ``timing``, ``confirm`` or
 ``confirm/screened`` a link, an ``--out`` that is itself a link: each is refused (exit 2, one line naming the link
 and its target) before anything is written, the link's target is left as it was, and what the output already
-held is kept. The safe writers (``probeflow_eval._io``) are checked the same way, link by link and depth by
+held is kept. The safe writers (``probeflow_eval.core._io``) are checked the same way, link by link and depth by
 depth, without a simulator; the commands reuse one tiny run and one tiny recommendation made per module.
 """
 
@@ -19,10 +19,10 @@ import pytest
 import torch
 from test_outputs_integrity import invoke, refused
 
-from probeflow_eval import _io
-from probeflow_eval._io import OutputError
 from probeflow_eval.cli import EXIT_UNDECIDED
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.core import _io
+from probeflow_eval.core._io import OutputError
+from probeflow_eval.results.records import EpisodeRecord
 
 TASK = "reach-v3"
 
@@ -149,7 +149,7 @@ def test_write_chunks_refuses_a_link_at_any_depth_of_the_run_directory(tmp_path,
 @pytest.mark.parametrize(("relative", "kind"), [("videos", "dir"), ("videos/e.gif", "file")], ids=["dir", "file"])
 def test_write_video_refuses_a_link_in_the_run_directory(tmp_path, relative, kind):
     pytest.importorskip("PIL")
-    from probeflow_eval.video import write_video
+    from probeflow_eval.run.video import write_video
 
     run, target = tmp_path / "run", victim(tmp_path)
     frames = [np.full((8, 8, 3), 40 * i, np.uint8) for i in range(3)]

@@ -174,8 +174,8 @@ def test_an_existing_out_needs_overwrite(run, tmp_path):
 
 
 def test_write_chunks_goes_through_the_safe_writer(tmp_path):
-    from probeflow_eval._io import OutputError
-    from probeflow_eval.records import EpisodeRecord
+    from probeflow_eval.core._io import OutputError
+    from probeflow_eval.results.records import EpisodeRecord
     from probeflow_eval.run.chunks import chunk_file, read_chunks, write_chunks
 
     inputs = [{"obs": {"state": torch.zeros(1, 3)}, "x0": torch.zeros(1, 2, 2)}]

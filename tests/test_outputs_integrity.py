@@ -19,8 +19,8 @@ import pytest
 from typer.testing import CliRunner
 
 from probeflow_eval.cli import app
-from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.demos.data import TaskDemos, write_meta, write_task_demos
+from probeflow_eval.results.records import EpisodeRecord
 from probeflow_eval.solvers import make_solver
 
 EULER, PROBEFLOW = "euler:n=2", make_solver("probeflow").spec
@@ -142,8 +142,8 @@ def forbid_work(monkeypatch) -> None:
     checkpoint to export, or training."""
     import matplotlib.figure
 
+    import probeflow_eval.demos.train as train_module
     import probeflow_eval.policies.checkpoint as checkpoint_module
-    import probeflow_eval.policies.train as train_module
 
     def work(*args, **kwargs):
         raise AssertionError("the command started its work before refusing its output")
@@ -392,8 +392,8 @@ def test_a_full_disk_is_one_line_exit_1_no_temporary_file_and_older_files_kept(
 
 # ---------------------------------------------------------------- episode videos (written by `run --videos`)
 def test_a_video_never_goes_through_a_link_and_a_full_disk_leaves_no_temporary_file(tmp_path):
-    from probeflow_eval._io import OutputError
-    from probeflow_eval.video import write_video
+    from probeflow_eval.core._io import OutputError
+    from probeflow_eval.run.video import write_video
 
     frames = [np.full((32, 32, 3), i * 40, np.uint8) for i in range(6)]
     victim, link = tmp_path / "victim.txt", tmp_path / "episode.gif"

@@ -12,7 +12,8 @@ import torch
 from typer.testing import CliRunner
 
 from probeflow_eval.cli import app
-from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
+from probeflow_eval.demos.data import TaskDemos, write_meta, write_task_demos
+from probeflow_eval.demos.train import TrainConfig, train_policy
 from probeflow_eval.policies import (
     ARCHITECTURES,
     ChunkStats,
@@ -24,13 +25,11 @@ from probeflow_eval.policies import (
     ModelConfig,
     Normalizer,
     PolicyConfig,
-    TrainConfig,
     build_model,
     count_params,
     load_checkpoint,
     load_policy,
     save_policy,
-    train_policy,
 )
 from probeflow_eval.solvers import list_solvers, make_solver
 
@@ -366,8 +365,8 @@ def test_train_config_rejects_bad_values(bad, message):
 
 def test_examples_pad_chunks_with_the_episodes_last_action(tmp_path):
     """Two episodes whose action is the step number: chunks never run into the next episode."""
-    from probeflow_eval.data import load_dataset
-    from probeflow_eval.policies.train import Examples, collect_examples
+    from probeflow_eval.demos.data import load_dataset
+    from probeflow_eval.demos.train import Examples, collect_examples
 
     steps = np.array([0, 1, 2, 10, 11, 12, 13, 99], np.float32)[:, None]
     demos = TaskDemos(
@@ -433,7 +432,7 @@ def test_training_lowers_the_loss_and_learns_both_modes(dataset, tmp_path):
 
 @pytest.mark.parametrize("how", ["uniform", "beta", "logit_normal"])
 def test_time_sampling_stays_in_the_unit_interval(how):
-    from probeflow_eval.policies.train import sample_t
+    from probeflow_eval.demos.train import sample_t
 
     t = sample_t(20_000, how, torch.Generator().manual_seed(0), torch.device("cpu"))
     assert 0 <= t.min() and t.max() <= 1 and 0.3 < t.mean() < 0.7

@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from probeflow_eval.cli import app
-from probeflow_eval.protocols import get_protocol, list_protocols, protocols_markdown
+from probeflow_eval.envs.protocols import get_protocol, list_protocols, protocols_markdown
 from probeflow_eval.run import RunConfig
 from probeflow_eval.run.config import canonical_identity
 
@@ -112,7 +112,7 @@ def test_the_lerobot_protocol_refuses_metaworld_without_lerobots_descriptions():
 
 
 def test_a_report_refuses_runs_made_under_different_protocols(tmp_path):
-    from probeflow_eval.report import check_one_protocol
+    from probeflow_eval.report.markdown import check_one_protocol
 
     manifests = [{"config": {"protocol": "lerobot"}}, {"config": {}}]
     with pytest.raises(ValueError, match=r"different evaluation protocols.*a \(lerobot\), b \(project\)"):

@@ -115,12 +115,12 @@ def test_ctrl_c_while_the_cli_imports_is_one_line_and_130():
 
 
 def test_ctrl_c_inside_a_command_without_its_own_handler_is_one_line_and_130(monkeypatch):
-    import probeflow_eval.protocols
+    import probeflow_eval.envs.protocols
 
     def interrupted():
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(probeflow_eval.protocols, "protocols_markdown", interrupted)
+    monkeypatch.setattr(probeflow_eval.envs.protocols, "protocols_markdown", interrupted)
     res = invoke("protocols")
     assert (res.exit_code, res.stderr.strip()) == (130, "interrupted"), res.output  # was click's "Aborted!", exit 1
 
@@ -296,7 +296,7 @@ def test_a_chunk_file_of_odd_shapes_is_named_not_its_intact_neighbour(recorded, 
 def test_without_the_policy_the_odd_file_is_told_by_the_majority_and_a_tie_names_both(tmp_path):
     import torch
 
-    from probeflow_eval.records import EpisodeRecord
+    from probeflow_eval.results.records import EpisodeRecord
     from probeflow_eval.run.chunks import chunk_file, read_chunk_files, write_chunks
 
     def record(episode, width):

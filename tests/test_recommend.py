@@ -11,10 +11,10 @@ import signal
 
 import pytest
 
-from probeflow_eval.aggregate import summarize
 from probeflow_eval.recommend import Objective, Recommendation, RecommendConfig, StageInterrupted, decide, ladder_search
 from probeflow_eval.recommend.decide import LADDER
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.results.aggregate import summarize
+from probeflow_eval.results.records import EpisodeRecord
 from probeflow_eval.run import RunInterrupted
 from probeflow_eval.solvers import make_solver
 
@@ -227,7 +227,7 @@ def tiny_is_evidence(monkeypatch):
     tests/test_recommend_integrity.py covers the branch that gives no spec."""
     import importlib
 
-    from probeflow_eval.registry import Registry
+    from probeflow_eval.core.registry import Registry
 
     rule = importlib.import_module("probeflow_eval.recommend.decide")  # the package exports a function `decide`
     monkeypatch.setattr(rule, "EVIDENCE_CHECKS", Registry("recommend evidence check"))
@@ -239,7 +239,7 @@ STAGES = ["timing", "record", "screen", "confirm/reference", "confirm/euler_1", 
 def interrupt_in(stage: str, monkeypatch) -> None:
     """Send this process SIGINT once, inside ``stage``: after its first episode record, or its third offline
     measurement (the screen)."""
-    from probeflow_eval.calibrate import SeedChunks
+    from probeflow_eval.offline.calibrate import SeedChunks
     from probeflow_eval.run.rundir import RunDir
 
     fired = []

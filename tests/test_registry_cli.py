@@ -4,7 +4,7 @@ import pytest
 from typer.testing import CliRunner
 
 from probeflow_eval.cli import app
-from probeflow_eval.registry import Registry
+from probeflow_eval.core.registry import Registry
 from probeflow_eval.solvers import list_solvers
 
 

@@ -502,7 +502,7 @@ def test_each_suite_says_its_own_step_limit():
 def test_command_lines_are_written_once_and_shell_quoted():
     import shlex
 
-    from probeflow_eval._command import command_line
+    from probeflow_eval.core._command import command_line
 
     line = command_line(
         "report experts",

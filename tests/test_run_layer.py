@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from probeflow_eval.cli import app
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.results.records import EpisodeRecord
 from probeflow_eval.run import RunConfig
 from probeflow_eval.solvers import make_solver
 
@@ -194,7 +194,7 @@ def _committed_reports():
 @pytest.mark.parametrize("report,runs,fidelity", list(_committed_reports()))
 @pytest.mark.system
 def test_committed_reports_regenerate_with_identical_table_rows(tmp_path, report, runs, fidelity):
-    from probeflow_eval.report import write_markdown
+    from probeflow_eval.report.markdown import write_markdown
 
     out = write_markdown(
         [ROOT / r for r in runs], tmp_path / "r.md", plots=False, fidelity=ROOT / fidelity if fidelity else None
@@ -205,7 +205,7 @@ def test_committed_reports_regenerate_with_identical_table_rows(tmp_path, report
 
 def test_an_allocation_figure_with_no_successful_episode_is_skipped_and_said(tmp_path):
     pytest.importorskip("matplotlib")
-    from probeflow_eval.report import write_markdown
+    from probeflow_eval.report.markdown import write_markdown
 
     run = tmp_path / "run"
     run.mkdir()

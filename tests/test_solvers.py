@@ -330,7 +330,7 @@ def test_times_accepts_slashes_and_sequences(value, times):
 
 # --------------------------------------------------------- every solver
 def solve_alone(solver, f, x0, cond):
-    from probeflow_eval import _tree
+    from probeflow_eval.core import _tree
 
     return torch.cat([solver.solve(f, x0[i : i + 1], _tree.take(cond, torch.tensor([i]))).x1 for i in range(len(x0))])
 

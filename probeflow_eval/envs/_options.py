@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from probeflow_eval._checks import is_int
+from probeflow_eval.core._checks import is_int
 
 RENDER_MODES = (None, "rgb_array")
 

@@ -16,8 +16,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
+from probeflow_eval.core.registry import Registry, unknown_message
 from probeflow_eval.envs._options import EnvOptions, check_seed
-from probeflow_eval.registry import Registry, unknown_message
 
 if TYPE_CHECKING:
     import gymnasium
@@ -27,7 +27,8 @@ ALL = "all"
 
 
 class BaseExpert(Protocol):
-    """A suite's own scripted expert (MetaWorld's policies, :mod:`probeflow_eval.experts.libero`): state -> action.
+    """A suite's own scripted expert (MetaWorld's policies, :mod:`probeflow_eval.demos.experts.libero`): state ->
+    action.
 
     Declared here, beside the suites whose experts implement it, so envs and experts both reach it downward.
     """

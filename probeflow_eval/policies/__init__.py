@@ -1,4 +1,5 @@
-"""Flow-matching policies: the model contract, the policy adapter, reference models, training, checkpoints.
+"""Flow-matching policies: the model contract, the policy adapter, reference models, checkpoints (training on
+demonstrations is :mod:`probeflow_eval.demos.train`).
 
 >>> import numpy as np
 >>> from probeflow_eval.policies import load_policy, set_single_thread
@@ -85,7 +86,6 @@ from probeflow_eval.policies.sources import (
     load_policy,
     pin_policy,
 )
-from probeflow_eval.policies.train import TrainConfig, train_policy
 
 __all__ = [
     "ARCHITECTURES",
@@ -107,7 +107,6 @@ __all__ = [
     "PolicySource",
     "ReferenceFlowModel",
     "StateEncoder",
-    "TrainConfig",
     "build_model",
     "check_pin",
     "DEFAULT_POLICIES",
@@ -126,5 +125,4 @@ __all__ = [
     "register_architecture",
     "save_policy",
     "set_single_thread",
-    "train_policy",
 ]

@@ -6,7 +6,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from probeflow_eval._tree import Cond
+from probeflow_eval.core._tree import Cond
 
 
 @runtime_checkable

@@ -16,11 +16,11 @@ from typing import Any
 import torch
 
 import probeflow_eval
-from probeflow_eval._io import OutputError, check_output_dir, check_outputs, make_dir, refuse_link, write_together
+from probeflow_eval.core._io import OutputError, check_output_dir, check_outputs, make_dir, refuse_link, write_together
+from probeflow_eval.core.registry import Registry
 from probeflow_eval.policies.flow_policy import FlowPolicy, SolverLike
 from probeflow_eval.policies.models import ModelConfig, ReferenceFlowModel, build_model
 from probeflow_eval.policies.normalizer import Normalizer
-from probeflow_eval.registry import Registry
 
 FORMAT = "probeflow-policy/1"
 WEIGHTS, CONFIG, CARD = "model.safetensors", "config.json", "MODEL_CARD.md"
@@ -97,7 +97,7 @@ def save_policy(
 ) -> Path:
     """Write ``model.safetensors`` and ``config.json`` (and ``card`` as MODEL_CARD.md) into the directory ``path``
     (created if needed), together: a failure (a full disk) leaves whatever was there as it was, and no temporary
-    file. Links are refused (:mod:`probeflow_eval._io`).
+    file. Links are refused (:mod:`probeflow_eval.core._io`).
 
     ``weights_dtype="float16"`` halves the file (for bundled checkpoints); the normaliser stays float32.
     """

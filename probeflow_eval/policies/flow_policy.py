@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from probeflow_eval.errors import Cancelled
+from probeflow_eval.core.errors import Cancelled
 from probeflow_eval.policies._protocol import FlowModel
 from probeflow_eval.policies._timing import clock
 from probeflow_eval.policies.normalizer import Normalizer
@@ -155,7 +155,7 @@ class FlowPolicy:
         #: (CPU copies), so the chunk can be replayed offline under any solver (``probeflow-eval fidelity``)
         self.recorded_inputs: list[dict[str, Any]] | None = None
         self.task: str | None = None
-        #: polled before every velocity call when set; True raises ``probeflow_eval.errors.Cancelled``, so a
+        #: polled before every velocity call when set; True raises ``probeflow_eval.core.errors.Cancelled``, so a
         #: stop request ends even a long solve within one velocity call
         self.should_stop: Callable[[], bool] | None = None
         self.reset()
@@ -298,7 +298,7 @@ class FlowPolicy:
         """One solve of the batch, or one per row for a solver whose batch is one ODE state (``"shared"``)."""
         if solver.batch_rule != "shared" or x0.shape[0] == 1:
             return [solver.solve(self._velocity(), x0, cond)]
-        from probeflow_eval import _tree
+        from probeflow_eval.core import _tree
 
         return [
             solver.solve(self._velocity(), x0[i : i + 1], _tree.take(cond, torch.tensor([i], device=x0.device)))

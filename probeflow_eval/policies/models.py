@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from probeflow_eval.registry import Registry
+from probeflow_eval.core.registry import Registry
 
 ARCHITECTURES: Registry[type[Head]] = Registry("architecture")
 

@@ -15,7 +15,7 @@ import hashlib
 from pathlib import Path
 from typing import Any, Protocol
 
-from probeflow_eval.registry import Registry
+from probeflow_eval.core.registry import Registry
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,7 +7,7 @@ import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
-from probeflow_eval._command import command_line
+from probeflow_eval.core._command import command_line
 from probeflow_eval.recommend.decide import Objective
 from probeflow_eval.solvers import make_solver
 
@@ -200,8 +200,8 @@ def _objective(
 
 
 def _seeds(value: str | Sequence[int] | None, default: Sequence[int], flag: str) -> tuple[int, ...]:
-    from probeflow_eval.fidelity import unique_seeds
-    from probeflow_eval.replay_config import ints
+    from probeflow_eval.offline.config import ints
+    from probeflow_eval.offline.fidelity import unique_seeds
     from probeflow_eval.run.config import MAX_SEED
 
     seeds = default if value is None else ints(value, flag) if isinstance(value, str) else tuple(value)

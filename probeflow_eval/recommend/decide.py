@@ -29,9 +29,9 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 
-from probeflow_eval.aggregate import Paired, SolverSummary, euler_steps, mcnemar_exact, paired, wilson
-from probeflow_eval.records import EpisodeRecord
-from probeflow_eval.registry import Registry
+from probeflow_eval.core.registry import Registry
+from probeflow_eval.results.aggregate import Paired, SolverSummary, euler_steps, mcnemar_exact, paired, wilson
+from probeflow_eval.results.records import EpisodeRecord
 
 ALPHA = 0.05
 #: The widest Wilson 95 % interval of the reference (50 points) that the rule still decides on: wider, the
@@ -332,7 +332,7 @@ def cheapest(objective: Objective, eligible: list[SolverSummary], versus: Versus
 
 
 def _kind(spec: str) -> str:
-    from probeflow_eval.aggregate import solver_family
+    from probeflow_eval.results.aggregate import solver_family
 
     family = solver_family(spec)
     if family == "euler":

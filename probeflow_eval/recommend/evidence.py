@@ -36,8 +36,8 @@ def evidence(out: Path) -> tuple[list[Any], list[Any], dict[str, str]]:
     """Every confirmation record, one summary per solver (labelled as its run spelled it), and each solver's role
     ("screened" for the shortlist, "euler" for the rest; the decision marks the reference). Refused when the
     stages were made with different checkpoints."""
-    from probeflow_eval.aggregate import summarize
-    from probeflow_eval.report import load_runs
+    from probeflow_eval.report.markdown import load_runs
+    from probeflow_eval.results.aggregate import summarize
     from probeflow_eval.run.rundir import read_manifest
 
     dirs = confirm_dirs(out)

@@ -30,8 +30,8 @@ from pathlib import Path
 from typing import Any
 
 import probeflow_eval.recommend.screen as screening
-from probeflow_eval._io import OutputError, check_dir, check_output_dir, make_dir, refuse_link
-from probeflow_eval._json import dumps, write_atomic
+from probeflow_eval.core._io import OutputError, check_dir, check_output_dir, make_dir, refuse_link
+from probeflow_eval.core._json import dumps, write_atomic
 from probeflow_eval.recommend.config import RecommendConfig
 from probeflow_eval.recommend.decide import Decision, decide, ladder_search
 from probeflow_eval.recommend.evidence import (
@@ -110,7 +110,7 @@ class Recommendation:
     ) -> list[Any]:
         """Run (or read back) one closed-loop run directory; its summaries. ``stage``: where its wall time adds up
         in stages.json (default: ``name``)."""
-        from probeflow_eval.aggregate import summarize
+        from probeflow_eval.results.aggregate import summarize
         from probeflow_eval.run import evaluate, read_run
         from probeflow_eval.run.rundir import MANIFEST, check_run
         from probeflow_eval.run.runner import work_remains
@@ -244,8 +244,8 @@ class Recommendation:
 
     def search(self, reference: Any) -> int:
         """E*'s step count: the ladder search, one closed-loop run directory per rung tried."""
-        from probeflow_eval.aggregate import euler_steps
         from probeflow_eval.recommend.decide import reaches
+        from probeflow_eval.results.aggregate import euler_steps
 
         top = euler_steps(self.config.reference) or 51
 
@@ -297,7 +297,7 @@ class Recommendation:
 
     def budget_euler(self, timing: dict[str, float]) -> None:
         """With a budget: the fixed Euler with the most steps within it, unless the search ran it."""
-        from probeflow_eval.aggregate import euler_steps
+        from probeflow_eval.results.aggregate import euler_steps
 
         budget = self.nfe_budget(timing)
         n = int(budget) if budget is not None else 0

@@ -10,7 +10,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._io import make_dir, write_together
+from probeflow_eval.core._io import make_dir, write_together
 from probeflow_eval.recommend.decide import Decision, Row, decide, percent
 from probeflow_eval.recommend.evidence import SCREEN, SHORTLIST, STAGES, config_of, evidence, read_request, read_stage
 
@@ -86,7 +86,7 @@ def _stage_lines(out: Path) -> list[str]:
 
 def _at_target_lines(screen: dict[str, Any], euler_steps: int) -> list[str]:
     """Each family's cheapest setting at E*'s offline error: what matching E* offline costs, family by family."""
-    from probeflow_eval.calibrate import pick
+    from probeflow_eval.offline.calibrate import pick
     from probeflow_eval.recommend.screen import euler_error, measured
 
     target = euler_error(screen, euler_steps)
@@ -233,7 +233,7 @@ def offline_plot(plt: Any, screen: dict[str, Any], shortlisted: list[str], euler
 def write_report(out: Path, dest: Path | None = None, *, overwrite: bool = True, command: str | None = None) -> Path:
     """``dest`` (default ``OUT/report.md``) and its offline plot beside it, written together; ``command``: the
     line that wrote it, said in it."""
-    from probeflow_eval._io import check_outputs
+    from probeflow_eval.core._io import check_outputs
 
     out = Path(out)
     dest = Path(dest) if dest is not None else out / "report.md"
@@ -255,7 +255,7 @@ def _plot_png(out: Path) -> bytes | None:
         import matplotlib.pyplot as plt
     except ImportError:
         return None
-    from probeflow_eval.report import png_bytes
+    from probeflow_eval.report.markdown import png_bytes
 
     screen = _screen(out)
     shortlist = read_stage(out, SHORTLIST) or {"picks": []}

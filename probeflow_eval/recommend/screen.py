@@ -1,7 +1,7 @@
 """The offline screen of ``recommend``: every tunable family replayed on the calibration seeds' chunks, and the
 shortlist of settings worth a closed-loop run.
 
-The screen measures each family's candidate settings (``probeflow_eval.calibrate.FAMILIES``: the ProbeFlow
+The screen measures each family's candidate settings (``probeflow_eval.offline.calibrate.FAMILIES``: the ProbeFlow
 epsilon grid on ``n_max`` 10 and 20, ``probe_table`` fits, AB2 n, Dense-Jump n and t_jump, Heun, midpoint and
 RK4 n) on the fit seed's
 chunks, against ``euler:n=200``, with Euler 1-50 beside them. No simulator runs: the screen is minutes.
@@ -22,8 +22,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval.calibrate import FAMILIES, Measured, SeedChunks, pick
-from probeflow_eval.fidelity import DEFAULT_REFERENCE, RecordedRun
+from probeflow_eval.offline.calibrate import FAMILIES, Measured, SeedChunks, pick
+from probeflow_eval.offline.fidelity import DEFAULT_REFERENCE, RecordedRun
 
 #: (family, base spec) screened, in this order; euler is measured for every n from the Euler errors.
 SCREENED = (
@@ -56,7 +56,7 @@ def screen(
     """Every screened family's settings on the fit seeds (and Euler 1-50 on fit and test), as JSON.
 
     ``check`` is called between measurements (it raises to stop: Ctrl-C lands within one replay)."""
-    from probeflow_eval._progress import progress_bar
+    from probeflow_eval.core._progress import progress_bar
     from probeflow_eval.policies import set_single_thread
 
     set_single_thread()

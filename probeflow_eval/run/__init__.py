@@ -11,11 +11,11 @@
 Modules, one concern each: ``config`` (what a run is, checked once), ``episode`` (one episode, no I/O),
 ``rundir`` (the on-disk format, the lock, resume), ``worker`` (units and the worker process), ``backends``
 (serial, process pool, Ray), ``interrupt`` (Ctrl-C / SIGTERM), ``runner`` (``evaluate``). The per-episode record
-it writes, ``EpisodeRecord``, lives below the run layer (``probeflow_eval.records``) so that aggregation and
+it writes, ``EpisodeRecord``, lives below the run layer (``probeflow_eval.results.records``) so that aggregation and
 reports reach it without importing the run; it is handed on here for users.
 """
 
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.results.records import EpisodeRecord
 from probeflow_eval.run.backends import BACKENDS, make_backend
 from probeflow_eval.run.config import DEFAULT_SOLVERS, RunConfig, SolverChoice
 from probeflow_eval.run.episode import EpisodeCancelled, episode_seed, run_episode

@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval.records import EpisodeRecord, RecordKey
+from probeflow_eval.results.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt
 from probeflow_eval.run.worker import Emit, Unit, Worker, errored_records

@@ -6,7 +6,7 @@ soon as the episodes in flight are cancelled (they are not recorded, so resuming
 depend on the backend or the number of workers: episode seeds fix scenes and noise.
 
 A unit whose worker dies is retried once in a fresh worker; after that its missing episodes are recorded as
-errors (``probeflow_eval.errors``: no outcome, in no rate, rerun on resume). Nothing is recorded once the run
+errors (``probeflow_eval.core.errors``: no outcome, in no rate, rerun on resume). Nothing is recorded once the run
 is stopping.
 """
 
@@ -18,9 +18,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
-from probeflow_eval._process import WorkerSlot, reap
-from probeflow_eval.records import RecordKey
-from probeflow_eval.registry import Registry
+from probeflow_eval.core._process import WorkerSlot, reap
+from probeflow_eval.core.registry import Registry
+from probeflow_eval.results.records import RecordKey
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt
 from probeflow_eval.run.worker import Emit, Unit, Worker, errored_records, serve

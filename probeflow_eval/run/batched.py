@@ -10,7 +10,7 @@ S. Only the times differ: a chunk's encoder / solver / total ms are its batched 
 says how many rows that call had. ProbeFlow ``batch=min`` couples the rows by design (one N from the batch's
 smallest S); RK45's shared step is solved per episode (``Solver.batch_rule``).
 
-What an exception means is the one rule of ``probeflow_eval.errors``, per episode: a policy failure in a batched
+What an exception means is the one rule of ``probeflow_eval.core.errors``, per episode: a policy failure in a batched
 solve is traced to its row by solving the rows again one at a time from the same noise; an env's error ends that
 episode only. A stop request cancels every episode in flight (they are rerun on resume).
 """
@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from probeflow_eval.errors import Cancelled, PolicyFailure, SimulationDiverged
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.core.errors import Cancelled, PolicyFailure, SimulationDiverged
+from probeflow_eval.results.records import EpisodeRecord
 from probeflow_eval.run.episode import EpisodeCancelled, Tally, episode_seed, record_of
 
 

@@ -4,7 +4,7 @@ For each episode record, ``chunks/<task>/seed<S>_ep<E>__<solver digest>.safetens
 order, the tensors the policy's encoder received (``obs.<name>``, e.g. the normalised state and the task
 index) and the initial noise ``x0``. Replaying ``encode(obs)`` and a solve from ``x0`` reproduces the chunk
 the run executed under the solver it ran, and gives what any other solver would have produced from the same
-closed-loop state and noise: offline fidelity without the simulator (``probeflow_eval.fidelity``).
+closed-loop state and noise: offline fidelity without the simulator (``probeflow_eval.offline.fidelity``).
 
 Files are read strictly (:func:`read_chunk_files`): a file that is not what ``run --record-chunks`` writes is
 named with what was expected and what was found (a ValueError), never replayed as it is or left to crash
@@ -22,8 +22,8 @@ from typing import Any
 
 import torch
 
-from probeflow_eval._io import make_dir, write_bytes
-from probeflow_eval.records import EpisodeRecord, RecordKey
+from probeflow_eval.core._io import make_dir, write_bytes
+from probeflow_eval.results.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.rundir import CHUNKS, warn
 
 FORMAT = "probeflow-chunks/1"

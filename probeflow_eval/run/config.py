@@ -15,8 +15,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._checks import is_int
-from probeflow_eval._command import command_line, with_default
+from probeflow_eval.core._checks import is_int
+from probeflow_eval.core._command import command_line, with_default
 from probeflow_eval.solvers import Solver, canonical_spec, make_solver
 
 #: The paper's comparison set (Table I): fixed Euler 50/20/10/3, AB2-10, RK45 and ProbeFlow's defaults.
@@ -265,7 +265,7 @@ class RunConfig:
 
     def header(self) -> str:
         """The run's first line: the protocol and what it sets for this suite (budget, images, seeds)."""
-        from probeflow_eval.protocols import get_protocol
+        from probeflow_eval.envs.protocols import get_protocol
 
         protocol = get_protocol(self.protocol)
         line = protocol.describe(self.suite)
@@ -285,9 +285,9 @@ _DEFAULTS = {f.name: f.default for f in dataclasses.fields(RunConfig)}
 def _fill_defaults(c: RunConfig) -> None:
     """The defaults that depend on the suite or the policy, worked out once, on the frozen config."""
     from probeflow_eval.envs import get_suite
+    from probeflow_eval.envs.protocols import default_protocol, get_protocol
     from probeflow_eval.policies import default_policy, describe_policy
     from probeflow_eval.policies.sources import split_spec
-    from probeflow_eval.protocols import default_protocol, get_protocol
 
     suite = get_suite(c.suite)
     if not c.policy:
@@ -387,7 +387,7 @@ def _seeds(seeds: str | Sequence[int]) -> tuple[int, ...]:
 
 def _refuse_empty_names(given: dict[str, Any]) -> None:
     """An empty ``--policy`` or ``--protocol`` is a mistake, not "the default" (leaving the flag out is)."""
-    from probeflow_eval.protocols import list_protocols
+    from probeflow_eval.envs.protocols import list_protocols
 
     expected = {
         "policy": "a bundled policy name or a checkpoint directory",
@@ -430,8 +430,8 @@ def _check_solvers(solvers: tuple[SolverChoice, ...]) -> None:
 
 def _check_against_suite_and_policy(c: RunConfig) -> None:
     from probeflow_eval.envs import get_suite
+    from probeflow_eval.envs.protocols import get_protocol
     from probeflow_eval.policies import check_device, describe_policy
-    from probeflow_eval.protocols import get_protocol
 
     suite = get_suite(c.suite)
     policy = describe_policy(c.policy)

@@ -15,8 +15,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from probeflow_eval.errors import Cancelled, PolicyFailure, SimulationDiverged
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.core.errors import Cancelled, PolicyFailure, SimulationDiverged
+from probeflow_eval.results.records import EpisodeRecord
 
 
 class ChunkStatsLike(Protocol):
@@ -64,7 +64,7 @@ def run_episode(
     on_frame: Callable[[np.ndarray], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
 ) -> EpisodeRecord:
-    """One episode. What its exceptions mean is ``probeflow_eval.errors``' rule: a :class:`PolicyFailure` is a
+    """One episode. What its exceptions mean is ``probeflow_eval.core.errors``' rule: a :class:`PolicyFailure` is a
     counted failure (``failure`` says why), any other exception a machine error (``error``, in no rate).
 
     ``on_frame``, if given, receives ``env.render()`` after the reset and after every step (for videos).

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._checks import is_int
+from probeflow_eval.core._checks import is_int
 
 FORMAT, VERSION = "probeflow-run", 2
 
@@ -148,7 +148,7 @@ def _check_solvers(path: Path, manifest: dict[str, Any]) -> None:
 
 
 def _check_protocol(path: Path, config: dict[str, Any]) -> None:
-    from probeflow_eval.protocols import PROTOCOLS
+    from probeflow_eval.envs.protocols import PROTOCOLS
 
     name = config["protocol"]
     if name not in PROTOCOLS:

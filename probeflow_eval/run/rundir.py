@@ -8,9 +8,9 @@ Layout::
     episodes.jsonl           one EpisodeRecord per line, appended and flushed as each episode ends
     episodes.rejected.jsonl  lines moved out of episodes.jsonl: {"line", "reason", "text"} (damaged, duplicate, or
                              a record outside the run's config)
-    episodes.errors.jsonl    error records (a machine fault stopped the episode; ``probeflow_eval.errors``) moved
+    episodes.errors.jsonl    error records (a machine fault stopped the episode; ``probeflow_eval.core.errors``) moved
                              out of episodes.jsonl when a resume reruns their episodes: the history of faults
-    summary.json             aggregates (``probeflow_eval.aggregate``), rewritten at the end of every run
+    summary.json             aggregates (``probeflow_eval.results.aggregate``), rewritten at the end of every run
     episodes.jsonl.gz        instead of episodes.jsonl in an archived run (``gzip episodes.jsonl``; ~6x smaller,
                              for committing large runs): read like it, never written (gunzip it to resume)
     .lock                    held (flock) by the run writing the directory; holds its pid
@@ -23,7 +23,7 @@ them the latest shape, their specs canonicalised on the way in.
 
 Records are read strictly: a line that is not a record of this run's config (a wrong type, ``"success":
 "false"``, a task, seed, episode or solver the manifest does not have) is damaged, named by file:line, moved
-aside on resume, and its episode runs again. Every write goes through ``probeflow_eval._io`` (no link is
+aside on resume, and its episode runs again. Every write goes through ``probeflow_eval.core._io`` (no link is
 followed at any depth below the run directory; a run directory holding one, or that is one, is refused).
 
 A run holds an exclusive ``flock`` on ``.lock`` for its whole life, so a second run on the same directory is
@@ -45,9 +45,9 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._io import check_dir, make_dir, open_append, open_lock, refuse_link, write_all
-from probeflow_eval._json import dumps, write_atomic
-from probeflow_eval.records import EpisodeRecord, RecordKey
+from probeflow_eval.core._io import check_dir, make_dir, open_append, open_lock, refuse_link, write_all
+from probeflow_eval.core._json import dumps, write_atomic
+from probeflow_eval.results.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig, canonical_identity, canonical_spec
 from probeflow_eval.run.manifest import FORMAT, VERSION, read_manifest_file
 
@@ -385,7 +385,7 @@ def _refuse_linked_members(path: Path, config: RunConfig) -> None:
     """A run directory someone handed over may hold links planted to redirect our writes: refuse it whole, before
     anything is written: its files, the folders below it the run writes into (``videos/``, ``chunks/<task>/``)
     and the files in those (their writers refuse a link planted later, too)."""
-    from probeflow_eval.video import VIDEOS
+    from probeflow_eval.run.video import VIDEOS
 
     for name in MEMBERS:
         refuse_link(path / name)

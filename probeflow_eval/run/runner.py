@@ -11,10 +11,10 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from probeflow_eval._io import check_output_dir
-from probeflow_eval._progress import progress_bar
-from probeflow_eval.aggregate import SolverSummary, summarize
-from probeflow_eval.records import EpisodeRecord, RecordKey
+from probeflow_eval.core._io import check_output_dir
+from probeflow_eval.core._progress import progress_bar
+from probeflow_eval.results.aggregate import SolverSummary, summarize
+from probeflow_eval.results.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.backends import SerialBackend, make_backend
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt, RunInterrupted

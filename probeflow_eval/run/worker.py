@@ -17,8 +17,8 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._process import die_with_parent, listen, worker_signals
-from probeflow_eval.records import EpisodeRecord, RecordKey
+from probeflow_eval.core._process import die_with_parent, listen, worker_signals
+from probeflow_eval.results.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig
 
 Emit = Callable[[EpisodeRecord], None]
@@ -66,8 +66,8 @@ class Worker:
 
     def __init__(self, config: RunConfig, run_dir: Path | None = None) -> None:
         """``run_dir``: where videos (``--videos``) and recorded chunks (``--record-chunks``) go."""
+        from probeflow_eval.envs.protocols import get_protocol
         from probeflow_eval.policies import describe_policy, load_policy, set_single_thread
-        from probeflow_eval.protocols import get_protocol
 
         set_single_thread()
         self.config = config
@@ -174,7 +174,7 @@ class Worker:
         video = frames is not None
         try:
             if video:
-                from probeflow_eval.video import write_video
+                from probeflow_eval.run.video import write_video
 
                 name = f"{unit.task}__{choice.label.replace('/', '-')}__seed{unit.seed}_ep{episode}.gif"
                 write_video(self.video_dir / name, frames, root=self.video_dir.parent)
@@ -207,7 +207,7 @@ def serve(conn: Any, config: RunConfig, run_dir: Path | None, parent: int) -> No
 
     Messages out: ("record", EpisodeRecord) | ("unit_done", Unit) | ("error", text).
     """
-    from probeflow_eval.errors import Cancelled
+    from probeflow_eval.core.errors import Cancelled
 
     stop = threading.Event()
     worker_signals(stop)  # Ctrl-C: the parent decides; SIGTERM to the group: cancel, never stop mid-write

@@ -11,8 +11,8 @@ from typing import Any, ClassVar
 
 import torch
 
-from probeflow_eval import _tree
-from probeflow_eval.errors import PolicyFailure
+from probeflow_eval.core import _tree
+from probeflow_eval.core.errors import PolicyFailure
 
 #: ``velocity(x, t, cond) -> v``: ``x`` is ``[b, ...]``, ``t`` a float tensor ``[b]`` (0 = noise, 1 = action).
 Velocity = Callable[[torch.Tensor, torch.Tensor, Any], torch.Tensor]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import difflib
 from typing import Any
 
-from probeflow_eval.registry import Registry
+from probeflow_eval.core.registry import Registry
 from probeflow_eval.solvers._base import Solver, coerce_option
 
 SOLVERS: Registry[type[Solver]] = Registry("solver")

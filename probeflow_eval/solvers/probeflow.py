@@ -7,7 +7,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from probeflow_eval import _tree
+from probeflow_eval.core import _tree
 from probeflow_eval.solvers._base import (
     NonFiniteVelocityError,
     Solver,

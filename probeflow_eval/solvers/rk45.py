@@ -72,7 +72,7 @@ class RK45Solver(Solver):
     def _solve(self, velocity: Velocity, x0: torch.Tensor, cond: Any) -> SolverOutput:
         if not self.per_sample:
             return self._solve_shared(velocity, x0, cond)
-        from probeflow_eval import _tree
+        from probeflow_eval.core import _tree
 
         outs = [
             self._solve_shared(velocity, x0[i : i + 1], _tree.take(cond, torch.tensor([i]))) for i in range(x0.shape[0])

@@ -19,10 +19,10 @@ import torch  # noqa: E402
 from lerobot_fixtures import KINDS, sizes  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
-from probeflow_eval._tree import take  # noqa: E402
 from probeflow_eval.cli import EXIT_UNDECIDED, app  # noqa: E402
+from probeflow_eval.core._tree import take  # noqa: E402
+from probeflow_eval.core.registry import Registry  # noqa: E402
 from probeflow_eval.policies import describe_policy, load_policy, policies_dir  # noqa: E402
-from probeflow_eval.registry import Registry  # noqa: E402
 from probeflow_eval.solvers import make_solver  # noqa: E402
 
 SUITE = "libero_object"

@@ -13,7 +13,7 @@ import pytest
 from lerobot_envs import METAWORLD, lerobot_env
 
 from probeflow_eval.envs import make_env
-from probeflow_eval.protocols import get_protocol
+from probeflow_eval.envs.protocols import get_protocol
 from probeflow_eval.run.episode import episode_seed
 
 pytestmark = pytest.mark.sim

@@ -16,7 +16,7 @@ from lerobot_envs import METAWORLD, lerobot_env, our_init_states
 
 from probeflow_eval.envs import make_env
 from probeflow_eval.envs.libero import TASKS
-from probeflow_eval.protocols import get_protocol
+from probeflow_eval.envs.protocols import get_protocol
 from probeflow_eval.run import RunConfig
 from probeflow_eval.run.episode import episode_seed
 

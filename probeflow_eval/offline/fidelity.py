@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from probeflow_eval._io import OutputError, check_outputs, make_dir, write_bytes, write_text
-from probeflow_eval.aggregate import quantile
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.core._io import OutputError, check_outputs, make_dir, write_bytes, write_text
+from probeflow_eval.results.aggregate import quantile
+from probeflow_eval.results.records import EpisodeRecord
 from probeflow_eval.run.chunks import CHUNKS, ChunkSet, read_chunk_files, with_chunks
 from probeflow_eval.run.config import SolverChoice, _check_solvers, canonical_spec
 from probeflow_eval.run.rundir import labels_of, pinned_policy, read_run
@@ -89,7 +89,7 @@ class Replay:
     def solve(self, solver: Solver) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """x1 [N, H, A], NFE [N] and steps [N] for every chunk, in batches (with torch's fast batched kernels: a
         chunk's result may differ from its batch-1 solve by float32 rounding)."""
-        from probeflow_eval import _tree
+        from probeflow_eval.core import _tree
         from probeflow_eval.policies.models import batch_kernels
 
         outs = []
@@ -101,7 +101,7 @@ class Replay:
 
     def time_b1(self, solver: Solver, sample: int) -> float:
         """Median ms of batch-1 solves over ``sample`` chunks spread evenly over the set."""
-        from probeflow_eval import _tree
+        from probeflow_eval.core import _tree
 
         times = []
         with torch.inference_mode():
@@ -418,7 +418,7 @@ def check_report(run: Path, out: Path, overwrite: bool = False) -> None:
 
 def write_report(result: FidelityResult, out: Path, command: str, overwrite: bool = False) -> list[Path]:
     """The markdown (with its reproducing ``command``), its JSON and, with matplotlib, the PNG plot."""
-    from probeflow_eval._json import dumps
+    from probeflow_eval.core._json import dumps
 
     check_report(result.run, out, overwrite)
     md, js, png = report_paths(out)

@@ -1,6 +1,6 @@
 """What ``probeflow-eval fidelity`` and ``calibrate`` replay, as configs: each setting's default once, here or in
 the library function it comes from, and the reproducing line written by the config (``run`` has
-:class:`~probeflow_eval.run.RunConfig`, ``collect`` :class:`~probeflow_eval.collect.CollectConfig`).
+:class:`~probeflow_eval.run.RunConfig`, ``collect`` :class:`~probeflow_eval.demos.collect.CollectConfig`).
 
 The CLI passes None for "not given"; :meth:`resolve` parses comma lists and fills the defaults.
 """
@@ -12,9 +12,9 @@ import inspect
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._command import command_line
-from probeflow_eval.calibrate import calibrate
-from probeflow_eval.fidelity import DEFAULT_REFERENCE, DEFAULT_TOLERANCE
+from probeflow_eval.core._command import command_line
+from probeflow_eval.offline.calibrate import calibrate
+from probeflow_eval.offline.fidelity import DEFAULT_REFERENCE, DEFAULT_TOLERANCE
 from probeflow_eval.run.config import check_number
 from probeflow_eval.solvers._base import MAX_STEPS
 
@@ -66,8 +66,8 @@ class FidelityConfig:
         )
 
     def replay(self) -> Any:
-        """The offline replay (:func:`probeflow_eval.fidelity.fidelity`), which can take minutes."""
-        from probeflow_eval.fidelity import fidelity, labels_for
+        """The offline replay (:func:`probeflow_eval.offline.fidelity.fidelity`), which can take minutes."""
+        from probeflow_eval.offline.fidelity import fidelity, labels_for
 
         specs = list(self.solvers) or list(labels_for(self.run).values())
         return fidelity(
@@ -98,7 +98,7 @@ class FidelityConfig:
 
 
 def _calibrate_default(name: str) -> Any:
-    """A default :func:`~probeflow_eval.calibrate.calibrate` declares: its signature stays the one source."""
+    """A default :func:`~probeflow_eval.offline.calibrate.calibrate` declares: its signature stays the one source."""
     return inspect.signature(calibrate).parameters[name].default
 
 
@@ -138,7 +138,7 @@ class CalibrateConfig:
         )
 
     def calibrate(self) -> Any:
-        """The calibration (:func:`probeflow_eval.calibrate.calibrate`)."""
+        """The calibration (:func:`probeflow_eval.offline.calibrate.calibrate`)."""
         return calibrate(
             self.run,
             self.family,

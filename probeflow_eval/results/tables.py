@@ -1,4 +1,4 @@
-"""Markdown of the result objects ``probeflow_eval.aggregate`` computes: the words and tables of a report, and
+"""Markdown of the result objects ``probeflow_eval.results.aggregate`` computes: the words and tables of a report, and
 no statistic (what a cell shows is computed there; here it is only rounded and laid out)."""
 
 from __future__ import annotations
@@ -6,7 +6,14 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 
-from probeflow_eval.aggregate import Baseline, ExpertSuccess, GroupSummary, OfflineComparison, SolverSummary, Verdict
+from probeflow_eval.results.aggregate import (
+    Baseline,
+    ExpertSuccess,
+    GroupSummary,
+    OfflineComparison,
+    SolverSummary,
+    Verdict,
+)
 
 
 def markdown_table(summaries: list[SolverSummary]) -> str:

@@ -1,9 +1,9 @@
-"""Roll out scripted experts into a demonstration dataset (format: ``probeflow_eval.data``).
+"""Roll out scripted experts into a demonstration dataset (format: ``probeflow_eval.demos.data``).
 
 A collection owns its directory and its processes, as a run does (``probeflow_eval.run``):
 
 - ``collect.json`` is written first: the config the directory is being collected for, then each finished task
-  with the sha256 of its ``.npz``. Every file is written whole through ``probeflow_eval._io``, and ``meta.json``
+  with the sha256 of its ``.npz``. Every file is written whole through ``probeflow_eval.core._io``, and ``meta.json``
   last, so a directory holding ``meta.json`` is a complete dataset and one without it is resumable.
 - Rerunning the same command on an unfinished directory keeps the tasks ``collect.json`` lists (while their
   file still has that sha256) and collects the rest. A task's bytes depend only on the config and the task, so
@@ -32,11 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from probeflow_eval._io import OutputError, check_output_dir, make_dir, refuse_link, write_text
-from probeflow_eval._process import WorkerSlot, die_with_parent, listen, reap, worker_signals
-from probeflow_eval._progress import progress_bar
-from probeflow_eval.data import TaskDemos, write_meta, write_task_demos
-from probeflow_eval.experts import EXPERT_STYLES, make_expert
+from probeflow_eval.core._io import OutputError, check_output_dir, make_dir, refuse_link, write_text
+from probeflow_eval.core._process import WorkerSlot, die_with_parent, listen, reap, worker_signals
+from probeflow_eval.core._progress import progress_bar
+from probeflow_eval.demos.data import TaskDemos, write_meta, write_task_demos
+from probeflow_eval.demos.experts import EXPERT_STYLES, make_expert
 
 #: Demonstrations use env seeds from here on; evaluation seeds stay below it, so no test scene is a demo scene.
 #: (Suites with a fixed set of scenes map seeds onto it, LIBERO as init state = seed % 50: use ``first_scene``.)
@@ -90,7 +90,7 @@ class CollectConfig:
         ``selection`` is the ``--tasks`` text as given (so 'all' stays 'all'; default: the task list). ``workers``
         > 1 is added for a resume line only: the data do not depend on it.
         """
-        from probeflow_eval._command import command_line
+        from probeflow_eval.core._command import command_line
 
         return command_line(
             "collect",

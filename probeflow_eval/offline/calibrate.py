@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from probeflow_eval.fidelity import (
+from probeflow_eval.core.registry import Registry
+from probeflow_eval.offline.fidelity import (
     BATCH,
     DEFAULT_REFERENCE,
     ORACLE_MAX_STEPS,
@@ -36,7 +37,6 @@ from probeflow_eval.fidelity import (
     rms_error,
     unique_seeds,
 )
-from probeflow_eval.registry import Registry
 from probeflow_eval.solvers import make_solver
 
 STATISTICS: dict[str, Callable[[np.ndarray], float]] = {
@@ -124,7 +124,7 @@ def _dense_jump(data: SeedChunks, base: str) -> list[str]:
 
 def _similarities(replay: Replay) -> np.ndarray:
     """ProbeFlow's probe S for every chunk (the probe is the same whatever N follows)."""
-    from probeflow_eval import _tree
+    from probeflow_eval.core import _tree
 
     solver = make_solver("probeflow")
     out = []

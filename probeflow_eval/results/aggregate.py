@@ -2,7 +2,7 @@
 them and reports only lay them out.
 
 Success is the mean +- std over seeds of each seed's success rate (pooling its tasks and episodes), with a
-Wilson 95% interval on all episodes pooled. Records of machine errors (``probeflow_eval.errors``) are no
+Wilson 95% interval on all episodes pooled. Records of machine errors (``probeflow_eval.core.errors``) are no
 outcomes: every statistic leaves them out, and a summary only counts them. Steps, NFE, calls and latencies are
 per-chunk means over every chunk of every episode (episodes weigh by their chunk count); latency percentiles are
 over episodes' means.
@@ -15,11 +15,11 @@ import functools
 import math
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping, Sequence
+from typing import Protocol
 
 import numpy as np
 
-from probeflow_eval.data import TaskDemos
-from probeflow_eval.records import EpisodeRecord
+from probeflow_eval.results.records import EpisodeRecord
 from probeflow_eval.solvers import Solver, make_solver
 
 
@@ -442,7 +442,16 @@ class ExpertSuccess:
     episodes: int
 
 
-def expert_success(tasks: Mapping[str, TaskDemos], partition: Mapping[str, Sequence[str]]) -> ExpertSuccess:
+class EpisodeOutcomes(Protocol):
+    """What expert success reads of a task's demonstrations (``probeflow_eval.demos.data.TaskDemos`` has it):
+    one entry per episode."""
+
+    success: np.ndarray  #: bool
+    mode: np.ndarray  #: int: the expert's mode (route) of the episode
+    seed: np.ndarray  #: int: its scene
+
+
+def expert_success(tasks: Mapping[str, EpisodeOutcomes], partition: Mapping[str, Sequence[str]]) -> ExpertSuccess:
     """Expert success of a dataset's ``tasks`` (task -> demos, in the dataset's order), grouped by ``partition``."""
     rows = []
     for task, demos in tasks.items():

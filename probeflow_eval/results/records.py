@@ -13,7 +13,7 @@ import dataclasses
 import math
 from typing import Any
 
-from probeflow_eval._json import nan_if_none
+from probeflow_eval.core._json import nan_if_none
 
 #: Key of a record: which episode of which task under which solver. One owner; everything else calls ``key()``.
 RecordKey = tuple[str, str, int, int, str]
@@ -38,7 +38,7 @@ class EpisodeRecord:
     total_ms: float
     env_ms: float  #: mean per env step
     wall_s: float
-    #: a machine fault that stopped the episode (``probeflow_eval.errors``): not an outcome, in no rate, retried
+    #: a machine fault that stopped the episode (``probeflow_eval.core.errors``): not an outcome, in no rate, retried
     error: str | None = None
     failure: str | None = None  #: why the policy failed, when it raised a PolicyFailure (counted as a failure)
     chunk_nfe: tuple[int, ...] = ()

@@ -21,9 +21,9 @@ import torch
 import torch.nn.functional as F
 
 import probeflow_eval
-from probeflow_eval._checks import is_int
-from probeflow_eval._command import command_line
-from probeflow_eval.data import DemoDataset, load_dataset
+from probeflow_eval.core._checks import is_int
+from probeflow_eval.core._command import command_line
+from probeflow_eval.demos.data import DemoDataset, load_dataset
 from probeflow_eval.policies.checkpoint import PolicyConfig, check_checkpoint_out, check_device, save_policy
 from probeflow_eval.policies.models import ARCHITECTURES, EncoderConfig, ModelConfig, ReferenceFlowModel, build_model
 from probeflow_eval.policies.normalizer import Normalizer

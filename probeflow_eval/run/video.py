@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from probeflow_eval._io import make_dir, write_bytes
+from probeflow_eval.core._io import make_dir, write_bytes
 
 #: the folder of a run directory that ``run --videos`` writes its GIFs into
 VIDEOS = "videos"
@@ -17,7 +17,7 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 20, *, root: Pa
     """Write ``frames`` (uint8 H x W x 3) to ``path``, atomically and never through a link.
 
     ``root``: the output ``path`` lies in (a run directory; default: ``path``'s folder): no folder below it may be
-    a link. The GIF is encoded in memory and handed to :func:`probeflow_eval._io.write_bytes`, so a full disk
+    a link. The GIF is encoded in memory and handed to :func:`probeflow_eval.core._io.write_bytes`, so a full disk
     leaves neither a half GIF nor a temporary file behind.
     """
     from PIL import Image

@@ -24,7 +24,7 @@ An expert is built for the env it acts in (``make_expert(style, env)``): it read
 state layout off ``env.unwrapped``, so no second simulator is built.
 
 >>> from probeflow_eval.envs import make_env
->>> from probeflow_eval.experts import make_expert
+>>> from probeflow_eval.demos.experts import make_expert
 >>> env = make_env("metaworld_mt50", "reach-wall-v3")
 >>> expert = make_expert("wall_detour", env)
 >>> obs, _ = env.reset(seed=0)
@@ -41,8 +41,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from probeflow_eval.core.registry import Registry
 from probeflow_eval.envs._suite import BaseExpert
-from probeflow_eval.registry import Registry
 
 if TYPE_CHECKING:
     import gymnasium
@@ -75,12 +75,12 @@ def _metaworld_expert(env: gymnasium.Env, **settings: Any) -> BaseExpert:
 
 
 def _libero_expert(env: gymnasium.Env, **settings: Any) -> BaseExpert:
-    from probeflow_eval.experts.libero import libero_base_expert  # imports the LIBERO wrapper: lazily
+    from probeflow_eval.demos.experts.libero import libero_base_expert  # imports the LIBERO wrapper: lazily
 
     return libero_base_expert(env, **settings)
 
 
-#: the LIBERO suites with a scripted expert (``probeflow_eval.experts.libero``)
+#: the LIBERO suites with a scripted expert (``probeflow_eval.demos.experts.libero``)
 _LIBERO_SUITES = ("libero_object", "libero_spatial", "libero_goal", "libero_10")
 for _suite in _LIBERO_SUITES:
     BASE_EXPERTS.register(_suite)(_libero_expert)
@@ -241,7 +241,7 @@ class BowlRimExpert:
     modes first hover over the bowl's centre (``centre_first``), so they are one path up to there and branch
     late, as ``wall_detour``'s routes do at the wall. A policy that averages the modes grips at the centre of the
     bowl, ~4.7 cm from either wall, and lifts nothing. For ``libero_spatial`` (the base expert must be a
-    bowl-picking :class:`~probeflow_eval.experts.libero.LiberoPickPlaceExpert`); ``base`` is the current mode's.
+    bowl-picking :class:`~probeflow_eval.demos.experts.libero.LiberoPickPlaceExpert`); ``base`` is the current mode's.
     """
 
     n_modes = 2

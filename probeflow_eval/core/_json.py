@@ -35,7 +35,7 @@ def nan_if_none(value: Any) -> float:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically, never through a link (``probeflow_eval._io.write_text``)."""
-    from probeflow_eval._io import write_text
+    """Write ``text`` to ``path`` atomically, never through a link (``probeflow_eval.core._io.write_text``)."""
+    from probeflow_eval.core._io import write_text
 
     write_text(path, text)

@@ -6,7 +6,7 @@ On-disk layout of a dataset directory::
                             "action_dim": A, "multimodality": {...}, "command": ..., "created": ...}
                            written last: a directory holding it is a complete dataset
     collect.json           written first by ``collect``: its config and each finished task's sha256, so an
-                           interrupted collection resumes (``probeflow_eval.collect``)
+                           interrupted collection resumes (``probeflow_eval.demos.collect``)
     <task>.npz             state        float32 [T, S]   observation["state"] at every step
                            action       float32 [T, A]   the expert's action at that step (already clipped)
                            episode_ends int64   [E]      exclusive end index of each episode in the T rows
@@ -17,6 +17,6 @@ On-disk layout of a dataset directory::
 Every episode is kept, successful or not (``success`` says which); training filters.
 """
 
-from probeflow_eval.data._format import DemoDataset, TaskDemos, load_dataset, write_meta, write_task_demos
+from probeflow_eval.demos.data._format import DemoDataset, TaskDemos, load_dataset, write_meta, write_task_demos
 
 __all__ = ["DemoDataset", "TaskDemos", "load_dataset", "write_meta", "write_task_demos"]

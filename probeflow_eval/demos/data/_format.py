@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from probeflow_eval._io import make_dir, write_bytes, write_text
+from probeflow_eval.core._io import make_dir, write_bytes, write_text
 
 FORMAT = "probeflow-demos/1"
 

@@ -17,7 +17,7 @@ object or the table); while holding, the controller lags ~1 cm under the load, s
 tolerances.
 
 >>> from probeflow_eval.envs import get_suite, make_env
->>> from probeflow_eval.experts.libero import libero_base_expert
+>>> from probeflow_eval.demos.experts.libero import libero_base_expert
 >>> env = make_env("libero_object", get_suite("libero_object").tasks()[0], seed=0)
 >>> expert = libero_base_expert(env)          # reads the task and env.unwrapped.state_layout
 >>> obs, _ = env.reset(); expert.reset(obs["state"], episode=0)

@@ -5,7 +5,7 @@ render size, when the camera image is taken, the instruction the policy reads an
 Each :class:`Protocol` states them, with the file they are read from; ``run --protocol NAME`` applies one, and
 the manifest, the run's header line and every report name it.
 
->>> from probeflow_eval.protocols import get_protocol, list_protocols
+>>> from probeflow_eval.envs.protocols import get_protocol, list_protocols
 >>> list_protocols()
 ['lerobot', 'openpi', 'openvla', 'project']
 >>> lerobot = get_protocol("lerobot")
@@ -30,7 +30,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval.registry import Registry
+from probeflow_eval.core.registry import Registry
 
 #: robosuite's camera observables: the images LIBERO's OffScreenRenderEnv returns from ``step()``, sampled by
 #: robosuite inside the physics substeps (not after the step) -- what LeRobot, OpenVLA and openpi feed policies.

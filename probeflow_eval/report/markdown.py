@@ -10,10 +10,10 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval._checks import is_int
-from probeflow_eval._command import command_line
-from probeflow_eval._io import OutputError, check_outputs, make_dir, write_text, write_together
-from probeflow_eval.aggregate import (
+from probeflow_eval.core._checks import is_int
+from probeflow_eval.core._command import command_line
+from probeflow_eval.core._io import OutputError, check_outputs, make_dir, write_text, write_together
+from probeflow_eval.results.aggregate import (
     Analysis,
     NoSharedSolver,
     OfflineComparison,
@@ -23,9 +23,8 @@ from probeflow_eval.aggregate import (
     expert_success,
     solver_family,
 )
-from probeflow_eval.records import EpisodeRecord
-from probeflow_eval.run.rundir import labels_of, read_run
-from probeflow_eval.tables import (
+from probeflow_eval.results.records import EpisodeRecord
+from probeflow_eval.results.tables import (
     baseline_table,
     expert_success_table,
     group_table,
@@ -35,6 +34,7 @@ from probeflow_eval.tables import (
     similarity_table,
     verdict_text,
 )
+from probeflow_eval.run.rundir import labels_of, read_run
 
 
 def load_runs(run_dirs: list[Path]) -> tuple[list[EpisodeRecord], list[dict[str, Any]]]:
@@ -240,7 +240,7 @@ def run_protocol(manifest: dict[str, Any]) -> str:
 
 
 def _protocol_text(manifest: dict[str, Any]) -> str:
-    from probeflow_eval.protocols import get_protocol
+    from probeflow_eval.envs.protocols import get_protocol
 
     name = run_protocol(manifest)
     return f"`{name}` ({get_protocol(name).summary})"
@@ -550,7 +550,7 @@ def _probe_dt_sweep(summaries: list[SolverSummary]) -> list[tuple[float, SolverS
 
 def expert_table(data_dirs: list[Path]) -> str:
     """Expert success per task (and per mode for multimodal styles) of demonstration datasets, as markdown."""
-    from probeflow_eval.data import load_dataset
+    from probeflow_eval.demos.data import load_dataset
 
     rows, made = [], []
     for root in data_dirs:

@@ -1,0 +1,1 @@
+"""Reports rebuilt from stored run directories: markdown, tables and plots, computing nothing."""

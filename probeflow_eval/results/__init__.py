@@ -1,0 +1,1 @@
+"""Per-episode records, the statistics over them (aggregate) and their markdown tables."""

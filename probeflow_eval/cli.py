@@ -159,6 +159,17 @@ def protocols_command() -> None:
             typer.echo(f"  not reproduced: {difference}")
 
 
+@app.command("latency-profiles")
+@boundary
+def latency_profiles_command() -> None:
+    """List the bundled device profiles (`run --latency profile:NAME`): each a linear latency model, base ms plus
+    ms per sequential velocity call, with the source of its numbers."""
+    from probeflow_eval.run.latency import PROFILES
+
+    for name, p in PROFILES.items():
+        typer.echo(f"{name}: {p.base_ms:.2f} ms + {p.per_call_ms:.3f} ms per call. Source: {p.source}.")
+
+
 def _train_option(name: str, text: str) -> Any:
     """A ``train`` option ``--name``: None is "not given", and the help shows TrainConfig's default for ``name``."""
     import dataclasses

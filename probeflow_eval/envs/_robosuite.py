@@ -110,6 +110,11 @@ class RobosuiteEnv(gym.Env[dict[str, np.ndarray], np.ndarray], abc.ABC):
         self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
         self.observation_space = self._observation_space()
 
+    @property
+    def control_period_s(self) -> float:
+        """Simulated seconds per step, from the sim: ``1 / control_freq``."""
+        return 1.0 / float(self._robosuite.control_freq)
+
     def _camera_kwargs(self) -> dict[str, Any]:
         """The robosuite constructor's camera arguments: observables for ``options.camera_observables``, else none
         (cameras are then rendered by ``_render_camera``, once per step)."""

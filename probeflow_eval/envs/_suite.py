@@ -66,6 +66,9 @@ class Suite(abc.ABC):
     name: ClassVar[str] = ""
     #: the suite's options; ``make`` accepts exactly its fields as keywords
     Options: ClassVar[type[EnvOptions]] = EnvOptions
+    #: seconds of simulated time per env step (a real-time run's control period, ``run --latency``); each
+    #: suite's value is its simulator's, which its env adapter reads back from the sim as ``control_period_s``
+    control_period_s: ClassVar[float] = 0.0
 
     @abc.abstractmethod
     def tasks(self) -> list[str]:

@@ -230,6 +230,8 @@ class LiberoSuite(Suite):
     """One LIBERO task suite (``libero_spatial``, ``libero_object``, ``libero_goal``, ``libero_10``, ``libero_90``)."""
 
     Options = LiberoOptions
+    #: LIBERO's ControlEnv builds robosuite with ``control_freq=20`` (its default): 50 ms per action
+    control_period_s = 0.05
 
     def __init__(self, suite: str) -> None:
         if suite not in TASKS:

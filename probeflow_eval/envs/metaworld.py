@@ -126,6 +126,9 @@ class MetaWorldSuite(Suite):
 
     name = "metaworld_mt50"
     Options = MetaWorldOptions
+    #: metaworld 3.1.1's SawyerXYZEnv steps ``frame_skip = 5`` MuJoCo substeps of ``model.opt.timestep = 2.5 ms``
+    #: per action (``MetaWorldEnv.control_period_s`` reads both from the sim): 12.5 ms, 80 Hz
+    control_period_s = 0.0125
 
     def tasks(self) -> list[str]:
         return list(INSTRUCTIONS)
@@ -207,6 +210,11 @@ class MetaWorldEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._frame: np.ndarray | None = None
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.observation_space = self._observation_space()
+
+    @property
+    def control_period_s(self) -> float:
+        """Simulated seconds per step, from the sim: ``frame_skip * model.opt.timestep``."""
+        return float(self._sim.frame_skip * self._sim.model.opt.timestep)
 
     def _observation_space(self) -> spaces.Dict:
         bounds = self._sim.sawyer_observation_space

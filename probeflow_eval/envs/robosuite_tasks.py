@@ -31,6 +31,7 @@ class RobosuiteSuite(Suite):
 
     name = "robosuite_tasks"
     Options = RobosuiteOptions
+    control_period_s = 0.05  #: ``control_freq=20`` below, LIBERO's rate
 
     def tasks(self) -> list[str]:
         return list(INSTRUCTIONS)

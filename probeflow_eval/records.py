@@ -48,18 +48,22 @@ class EpisodeRecord:
     #: rows of the batched call each chunk was solved in (``run --batch``); empty: every chunk at batch 1. The
     #: chunk's encoder / solver / total ms are that call's, not a deployment latency
     chunk_batch: tuple[int, ...] = ()
+    #: control steps each chunk's inference took under the run's latency model (``run --latency``); empty: no
+    #: latency model (the synchronous loop), and then left out of the JSON
+    chunk_delay: tuple[int, ...] = ()
 
     def key(self) -> RecordKey:
         return (self.suite, self.task, self.seed, self.episode, self.solver)
 
     def to_json(self) -> dict[str, Any]:
         """A plain dict; NaN stays NaN here and becomes null in ``_json.dumps``. ``chunk_batch`` is left out at
-        batch 1, so records of unbatched runs read as they always did."""
+        batch 1 and ``chunk_delay`` without a latency model, so records of such runs read as they always did."""
         out = {
             f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)
         }
-        if not out["chunk_batch"]:
-            del out["chunk_batch"]
+        for name in ("chunk_batch", "chunk_delay"):
+            if not out[name]:
+                del out[name]
         return out
 
     @classmethod
@@ -114,7 +118,7 @@ class EpisodeRecord:
 
 
 _FLOATS = ("nfe", "steps", "calls", "similarity", "encoder_ms", "solver_ms", "total_ms", "env_ms", "wall_s")
-_INT_LISTS = ("chunk_nfe", "chunk_steps", "chunk_calls", "chunk_batch")
+_INT_LISTS = ("chunk_nfe", "chunk_steps", "chunk_calls", "chunk_batch", "chunk_delay")
 _REQUIRED = ("suite", "task", "seed", "episode", "solver", "success", "env_steps", "chunks")
 
 

@@ -51,11 +51,19 @@ def test_resolve_takes_exactly_the_fields_and_parses_each_raw_value_by_its_decla
         RunConfig.resolve(solvers="euler:n=3")  # a string would be iterated by character
 
 
+#: the real-time settings: at their defaults (the synchronous loop) no flag, so old reproducing lines are unchanged
+REALTIME = ("latency", "execution", "control_hz")
+
+
 def test_the_reproducing_command_names_every_setting_back():
     config = RunConfig.resolve(
         tasks="reach-wall-v3", seeds="3", solvers=["euler:n=3"], episodes=2, batch=2, n_action_steps=4
     )
     line = config.command("runs/x")
     for name, flag, *_ in run_settings():
-        if name not in ("videos", "record_chunks"):  # off is no flag, as before they existed
+        if name not in ("videos", "record_chunks", *REALTIME):  # off is no flag, as before they existed
             assert flag in line, name
+    realtime = RunConfig.resolve(
+        tasks="reach-wall-v3", seeds="3", solvers=["euler:n=3"], latency="fixed:ms=20", execution="hold", control_hz=25
+    ).command("runs/x")
+    assert all(flag in realtime for name, flag, *_ in run_settings() if name in REALTIME)  # on: named back

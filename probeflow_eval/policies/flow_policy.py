@@ -151,6 +151,7 @@ class FlowPolicy:
         self._queue: collections.deque[np.ndarray] = collections.deque()
         self._history: collections.deque[Mapping[str, Any]] = collections.deque(maxlen=self.n_obs_steps)
         self.chunk_stats: list[ChunkStats] = []
+        self._last_x1: torch.Tensor | None = None  # the last solve's x1, model space (``plan``)
         #: when a list, every chunk appends the solver's inputs to it: {"obs": the encoder's tensors, "x0": noise}
         #: (CPU copies), so the chunk can be replayed offline under any solver (``probeflow-eval fidelity``)
         self.recorded_inputs: list[dict[str, Any]] | None = None
@@ -220,6 +221,21 @@ class FlowPolicy:
                 )
             self._queue.extend(chunk[: self.n_action_steps])
         return self._queue.popleft()
+
+    def observe(self, obs: Mapping[str, Any]) -> None:
+        """The real-time loop's view of one control step's observation (``act`` takes it itself)."""
+        if self.n_obs_steps > 1:
+            self._history.append(obs)
+
+    def plan(
+        self, obs: Mapping[str, Any], guide: Callable[[Callable[..., torch.Tensor]], Any] | None = None
+    ) -> tuple[np.ndarray, torch.Tensor]:
+        """One chunk for the real-time loop (``run --latency``): its actions ``[H, A]`` and the solver's ``x1``
+        ``[1, H, A]`` in the model's space (RTC's guidance target). Draws noise as :meth:`act` does, so at zero
+        delay the loop gets ``act``'s chunks. ``guide`` wraps the velocity (RTC's guided inpainting, by autograd)."""
+        chunk, stats = self._predict(obs, self._solver, self._generator, history=tuple(self._history), guide=guide)
+        self.chunk_stats.append(stats)
+        return chunk, self._last_x1
 
     def predict_chunk(self, obs: Mapping[str, Any], solver: SolverLike | None = None) -> np.ndarray:
         """Predict one action chunk: ``[H, A]`` for an unbatched obs (state ``[S]``), ``[B, H, A]`` for a batch.
@@ -341,9 +357,10 @@ class FlowPolicy:
         solver: Solver,
         generator: torch.Generator,
         history: Sequence[Mapping[str, Any]] = (),
+        guide: Callable[[Callable[..., torch.Tensor]], Any] | None = None,
     ) -> tuple[np.ndarray, ChunkStats]:
         device = self.device
-        with torch.inference_mode():
+        with torch.inference_mode() if guide is None else torch.no_grad():  # a guide takes gradients itself
             start = clock(device)
             batch, unbatched = self._to_batch(obs) if self.n_obs_steps == 1 else self._stack(history or (obs,))
             cond = self.model.encode(batch)
@@ -358,8 +375,9 @@ class FlowPolicy:
                     }
                 )
             solve_start = clock(device)
-            out = solver.solve(self._velocity(), x0, cond)
+            out = solver.solve(self._velocity() if guide is None else guide(self._velocity()), x0, cond)
             solved = clock(device)
+            self._last_x1 = out.x1
             if self._decode is not None:
                 x1 = self._decode(out.x1)
             else:

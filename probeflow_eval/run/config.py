@@ -163,11 +163,47 @@ class RunConfig:
         cli=bool,
     )
 
+    latency: str = _field(
+        "none",
+        "--latency",
+        "latency model of a chunk's inference: none (the world waits), fixed:ms=M, "
+        "linear:base_ms=B,per_call_ms=C, profile:NAME (`probeflow-eval latency-profiles`) or measured "
+        "(this machine's clock: not reproducible); docs/realtime.md",
+    )
+    execution: str = _field(
+        "sync",
+        "--execution",
+        "what the robot does while the policy thinks: sync (the world waits), hold[:mode=repeat|still], "
+        "async or rtc[:beta=B] (real-time chunking); needs --latency for all but sync",
+    )
+    control_hz: float | None = _field(
+        None,
+        "--control-hz",
+        "control rate of a real-time run, Hz (default: the simulator's own; MetaWorld 80, LIBERO 20)",
+        cli=float,
+    )
+
     def __post_init__(self) -> None:
         _fill_defaults(self)
         _check_counts(self)
         _check_solvers(self.solvers)
         _check_against_suite_and_policy(self)
+        from probeflow_eval.run.realtime_config import check_realtime
+
+        check_realtime(self)
+
+    @property
+    def realtime(self) -> Any:
+        """The resolved real-time loop settings (``RealTime``), or None under ``--latency none``."""
+        from probeflow_eval.run.realtime_config import realtime_of
+
+        return realtime_of(self)
+
+    def realtime_manifest(self) -> dict[str, Any]:
+        """What the manifest records of a real-time run: the model, its numbers and source, the period."""
+        from probeflow_eval.run.realtime_config import manifest_entry
+
+        return manifest_entry(self)
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -234,6 +270,9 @@ class RunConfig:
         for name in ("videos", "record_chunks"):
             if not data[name]:
                 del data[name]  # absent means off, so run directories made before the option still resume
+        for name in ("latency", "execution", "control_hz"):
+            if data[name] == _DEFAULTS[name]:
+                del data[name]  # absent means synchronous, so manifests made before real-time runs are unchanged
         return data
 
     def identity(self) -> dict[str, Any]:
@@ -257,8 +296,8 @@ class RunConfig:
                 flags.append((flag, ",".join(map(str, value))))
             elif f.name == "videos":
                 flags.append((flag, value or None))  # off is no flag, as before the option existed
-            elif f.name == "batch":
-                flags.append((flag, value if value != 1 else None))
+            elif f.name in ("batch", "latency", "execution"):
+                flags.append((flag, value if value != _DEFAULTS[f.name] else None))  # the default is no flag
             else:
                 flags.append((flag, value))
         return flags
@@ -271,7 +310,12 @@ class RunConfig:
         line = protocol.describe(self.suite)
         if self.max_steps != protocol.max_steps(self.suite):
             line += f"; --max-steps {self.max_steps} replaces its budget"
-        return line + (f"; --batch {self.batch}" if self.batch > 1 else "")
+        line += f"; --batch {self.batch}" if self.batch > 1 else ""
+        if self.realtime is not None:
+            from probeflow_eval.run.realtime_config import describe
+
+            line += "; " + describe(self)
+        return line
 
     def command(self, out: Any) -> str:
         """The ``probeflow-eval run`` command that reproduces this run into ``out``."""

@@ -63,21 +63,27 @@ def run_episode(
     solver: str,
     on_frame: Callable[[np.ndarray], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    realtime: Any = None,
 ) -> EpisodeRecord:
     """One episode. What its exceptions mean is ``probeflow_eval.errors``' rule: a :class:`PolicyFailure` is a
     counted failure (``failure`` says why), any other exception a machine error (``error``, in no rate).
 
     ``on_frame``, if given, receives ``env.render()`` after the reset and after every step (for videos).
     ``should_stop`` is polled before every step and by the policy between velocity calls; when it says yes
-    the episode raises :class:`EpisodeCancelled`.
+    the episode raises :class:`EpisodeCancelled`. ``realtime`` (a :class:`~probeflow_eval.run.realtime.RealTime`)
+    runs the real-time loop instead, and the record gets ``chunk_delay``.
     """
     scene, name = episode_seed(seed, episode), f"{task} seed {seed} episode {episode} under {solver}"
     started, tally, error, failure = time.perf_counter(), Tally(), None, None
+    delays: list[int] = []
     if should_stop is not None and hasattr(policy, "should_stop"):
         policy.should_stop = should_stop  # a long solve (RK45 on a VLA, many steps) is cancelled mid-chunk too
     try:
         policy.reset(seed=scene, task=task)
-        _roll(env, policy, tally, scene, name, on_frame, should_stop)
+        if realtime is None:
+            _roll(env, policy, tally, scene, name, on_frame, should_stop)
+        else:
+            _roll_realtime(env, policy, tally, scene, name, on_frame, should_stop, realtime, delays)
     except Cancelled as err:
         raise EpisodeCancelled(name) from err
     except PolicyFailure as err:  # the policy's doing: a counted failure, with the reason
@@ -97,6 +103,7 @@ def run_episode(
         wall_s=time.perf_counter() - started,
         error=error,
         failure=failure,
+        chunk_delay=tuple(delays),
     )
 
 
@@ -126,21 +133,59 @@ def _roll(
     while True:
         if should_stop is not None and should_stop():
             raise EpisodeCancelled(name)
-        action = policy.act(obs if instruction is None else {**obs, "instruction": instruction})
-        t0 = time.perf_counter()
-        obs, _, terminated, truncated, info = env.step(action)
-        tally.env_time += time.perf_counter() - t0
-        tally.steps += 1
-        if on_frame is not None:
-            on_frame(env.render())
-        tally.success = tally.success or bool(info.get("is_success", False))
-        if not np.all(np.isfinite(obs["state"])):
-            raise SimulationDiverged(f"the simulator returned a non-finite state at step {tally.steps}")
-        if terminated or truncated:
+        obs, done = env_step(
+            env, policy.act(obs if instruction is None else {**obs, "instruction": instruction}), tally, on_frame
+        )
+        if done:
             return
 
 
-def record_of(stats: list[ChunkStatsLike], **fields: Any) -> EpisodeRecord:
+def env_step(
+    env: Any, action: np.ndarray, tally: Tally, on_frame: Callable[[np.ndarray], None] | None
+) -> tuple[dict[str, Any], bool]:
+    """One env step counted into ``tally``: (the observation, whether the episode ended)."""
+    t0 = time.perf_counter()
+    obs, _, terminated, truncated, info = env.step(action)
+    tally.env_time += time.perf_counter() - t0
+    tally.steps += 1
+    if on_frame is not None:
+        on_frame(env.render())
+    tally.success = tally.success or bool(info.get("is_success", False))
+    if not np.all(np.isfinite(obs["state"])):
+        raise SimulationDiverged(f"the simulator returned a non-finite state at step {tally.steps}")
+    return obs, bool(terminated or truncated)
+
+
+def _roll_realtime(
+    env: Any,
+    policy: Policy,
+    tally: Tally,
+    scene: int,
+    name: str,
+    on_frame: Callable[[np.ndarray], None] | None,
+    should_stop: Callable[[], bool] | None,
+    realtime: Any,
+    delays: list[int],
+) -> None:
+    """As :func:`_roll`, under the real-time loop of ``probeflow_eval.run.realtime``; fills ``delays``."""
+    from probeflow_eval.run.realtime import Loop, roll_realtime
+
+    obs, info = env.reset(seed=scene)
+    instruction = info.get("instruction")  # what the env states; a VLA reads it with the obs
+    if on_frame is not None:
+        on_frame(env.render())
+
+    def step(action: np.ndarray) -> tuple[dict[str, Any], bool]:
+        if should_stop is not None and should_stop():
+            raise EpisodeCancelled(name)
+        return env_step(env, action, tally, on_frame)
+
+    loop = Loop(realtime, policy, lambda o: o if instruction is None else {**o, "instruction": instruction}, step, obs)
+    loop.delays = delays
+    roll_realtime(loop)
+
+
+def record_of(stats: list[ChunkStatsLike], *, chunk_delay: tuple[int, ...] = (), **fields: Any) -> EpisodeRecord:
     """The record of an episode from its chunks' stats (``run_episode`` and ``run --batch`` both)."""
     batches = tuple(int(getattr(s, "batch", 1)) for s in stats)
     return EpisodeRecord(
@@ -157,5 +202,6 @@ def record_of(stats: list[ChunkStatsLike], **fields: Any) -> EpisodeRecord:
         chunk_steps=tuple(int(s.steps) for s in stats),
         chunk_calls=tuple(int(s.calls) for s in stats),
         chunk_similarity=tuple(float(s.similarity) for s in stats),
+        chunk_delay=tuple(chunk_delay),
         **fields,
     )

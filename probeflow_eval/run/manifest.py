@@ -64,6 +64,13 @@ CONFIG = (
     Field("record_chunks", "true or false", lambda v: isinstance(v, bool)),
     Field("videos", "an int >= 0", _at_least(0)),
     Field("batch", "an int >= 1", _at_least(1)),
+    Field("latency", "a latency model spec (a non-empty string)", _name),
+    Field("execution", "an execution strategy spec (a non-empty string)", _name),
+    Field(
+        "control_hz",
+        "null or a number > 0",
+        lambda v: v is None or (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0),
+    ),
 )
 #: the manifest's top level, after the version-1 upgrade (which supplies ``solvers``).
 TOP = (
@@ -79,6 +86,9 @@ TOP = (
     Field("hardware", "an object (machine, cpus, ...)", lambda v: isinstance(v, dict), required=True),
     Field("torch_threads", "an int >= 1", _at_least(1), required=True),
     Field("policy_pin", 'an object {"spec", "location", "sha256"}', lambda v: isinstance(v, dict)),
+    Field(
+        "realtime", "an object (the real-time loop's latency model and control period)", lambda v: isinstance(v, dict)
+    ),
     Field("git_revision", "null or a string", lambda v: v is None or isinstance(v, str)),
     Field("created", "a string (UTC time)", lambda v: isinstance(v, str)),
 )

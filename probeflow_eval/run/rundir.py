@@ -338,6 +338,7 @@ def _check_or_write_manifest(path: Path, config: RunConfig) -> None:
         "solvers": [{"spec": c.spec, "label": c.label} for c in config.solvers],
         **_provenance(),
         "command": config.command(path),
+        **({"realtime": config.realtime_manifest()} if config.realtime is not None else {}),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     write_atomic(path / MANIFEST, dumps(manifest, indent=2) + "\n")

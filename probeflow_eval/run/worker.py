@@ -164,6 +164,7 @@ class Worker:
             solver=choice.spec,
             on_frame=frames.append if video else None,
             should_stop=should_stop,
+            realtime=c.realtime,
         )
         return self._files(unit, episode, choice, rec, frames if video else None, self.policy.recorded_inputs)
 

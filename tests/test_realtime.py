@@ -234,6 +234,29 @@ def test_the_same_real_time_command_twice_gives_the_same_records(tmp_path):
     assert {r["solver"]: r["chunk_delay"][0] for r in records(tmp_path / "a")}["euler:n=3"] == 5
 
 
+def test_two_worker_processes_give_the_one_workers_real_time_records(tmp_path):
+    keys, flags = (*OUTCOME, "chunk_delay"), ("--latency", "fixed:ms=50", "--execution", "async", "--seeds", "0,1")
+    for name, workers in (("one", "1"), ("two", "2")):
+        res = invoke([*run_args(tmp_path / name, *flags, solvers=("probeflow",)), "--workers", workers])
+        assert res.exit_code == 0, res.output
+    assert outcomes(tmp_path / "one", keys) == outcomes(tmp_path / "two", keys)
+    assert len(records(tmp_path / "two")) == 2
+
+
+def test_a_real_time_run_resumes_and_reruns_from_its_manifest(tmp_path):
+    out, flags = tmp_path / "run", ("--latency", "linear:base_ms=10,per_call_ms=5", "--execution", "hold")
+    assert invoke(run_args(out, *flags)).exit_code == 0
+    before = (out / "episodes.jsonl").read_text()
+    again = invoke(run_args(out, *flags))  # the same run: nothing left to do
+    assert again.exit_code == 0 and (out / "episodes.jsonl").read_text() == before
+    other = invoke(run_args(out, "--latency", "fixed:ms=10", "--execution", "hold"))  # another run: refused
+    assert other.exit_code == 2 and (out / "episodes.jsonl").read_text() == before
+    rerun = invoke(["run", "--config", out / "manifest.json", "--out", tmp_path / "rerun"])
+    assert rerun.exit_code == 0, rerun.output
+    keys = (*OUTCOME, "chunk_delay")
+    assert outcomes(tmp_path / "rerun", keys) == outcomes(out, keys)
+
+
 # ------------------------------------------------------------------ 4. RTC's guidance
 def test_rtc_weights_are_lerobots_exp_schedule():
     from probeflow_eval.run.realtime import prefix_weights

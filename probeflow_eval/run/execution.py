@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from probeflow_eval.registry import Registry
+from probeflow_eval.core.registry import Registry
 from probeflow_eval.run.latency import parse_options, split_spec
 
 #: RTC's guidance-weight clip beta (Black et al. 2025, arXiv 2506.07339, section 4: beta = 5 in every experiment)

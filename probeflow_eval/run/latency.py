@@ -16,7 +16,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
-from probeflow_eval.registry import Registry, unknown_message
+from probeflow_eval.core.registry import Registry, unknown_message
 
 #: ``d = ceil(latency / period - DELAY_EPSILON)``: a latency of exactly k control periods is k steps although
 #: ``latency / period`` lands a few ulps above k in floating point; anything more than a millionth of a period

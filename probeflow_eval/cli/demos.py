@@ -1,0 +1,175 @@
+"""Demonstrations and policies: ``collect``, ``train``, ``export``."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from probeflow_eval.cli._common import boundary
+from probeflow_eval.core._progress import console
+
+
+def _train_option(name: str, text: str) -> Any:
+    """A ``train`` option ``--name``: None is "not given", and the help shows TrainConfig's default for ``name``."""
+
+    from probeflow_eval.core._command import with_default
+    from probeflow_eval.demos.train import TrainConfig
+
+    default = {f.name: f.default for f in dataclasses.fields(TrainConfig)}[name]
+    return typer.Option(None, "--" + name.replace("_", "-"), help=with_default(text, default).strip())
+
+
+@boundary
+def train_command(
+    data: Path = typer.Option(..., "--data", help="demonstration dataset directory (from `probeflow-eval collect`)"),
+    out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
+    tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks to train on (default: all)"),
+    state_keys: str | None = typer.Option(
+        None,
+        "--state-keys",
+        help="comma-separated regexes over the state's slice "
+        "names (meta.json state_layout) to train on, e.g. 'robot0_eef_pos,robot0_gripper_qpos,.*_pos' "
+        "(default: the whole state)",
+    ),
+    steps: int | None = _train_option("steps", "optimiser iterations"),
+    seed: int | None = _train_option("seed", "seed for weights, batches and noise"),
+    horizon: int | None = _train_option("horizon", "action chunk length H"),
+    n_action_steps: int | None = _train_option("n_action_steps", "actions executed per chunk K"),
+    arch: str | None = _train_option("arch", "velocity head: film_mlp or dit"),
+    width: int | None = _train_option("width", "head and encoder width"),
+    blocks: int | None = _train_option("blocks", "residual blocks (film_mlp) or layers (dit)"),
+    batch_size: int | None = _train_option("batch_size", ""),
+    lr: float | None = _train_option("lr", "peak AdamW learning rate (cosine decay)"),
+    weight_decay: float | None = _train_option("weight_decay", ""),
+    warmup_steps: int | None = _train_option("warmup_steps", ""),
+    grad_clip: float | None = _train_option("grad_clip", "max gradient norm; 0 disables"),
+    t_sampling: str | None = _train_option("t_sampling", "uniform, beta or logit_normal"),
+    use_task_id: bool | None = typer.Option(None, "--task-id/--no-task-id", help="learned task embedding"),
+    device: str | None = _train_option("device", "torch device, e.g. cpu or cuda"),
+    threads: int = typer.Option(1, "--threads", help="torch CPU threads"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar with the loss"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out"),
+) -> None:
+    """Train a flow-matching policy on demonstrations and save a checkpoint (unset options: TrainConfig's defaults)."""
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    import torch
+
+    from probeflow_eval.demos.train import TrainConfig, train_policy
+    from probeflow_eval.policies import set_single_thread
+
+    if threads == 1:
+        set_single_thread()
+    else:
+        torch.set_num_threads(threads)
+    config = TrainConfig.resolve(
+        tasks=tasks,
+        state_keys=state_keys,
+        steps=steps,
+        seed=seed,
+        horizon=horizon,
+        n_action_steps=n_action_steps,
+        arch=arch,
+        width=width,
+        blocks=blocks,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        warmup_steps=warmup_steps,
+        grad_clip=grad_clip,
+        t_sampling=t_sampling,
+        use_task_id=use_task_id,
+        device=device,
+        progress=progress,
+    )
+    path = train_policy(data, out, config, overwrite=overwrite)
+
+    summary = json.loads((path / "config.json").read_text())["training"]
+    console().print(
+        f"saved {path}: train loss {summary['initial_train_loss']:.4f} -> {summary['final_train_loss']:.4f} "
+        f"({summary['steps_per_s']} steps/s, {summary['examples']} examples)"
+    )
+
+
+def _collect_option(name: str, flag: str, text: str) -> Any:
+    """A ``collect`` option: None is "not given", and the help shows CollectConfig's default for field ``name``."""
+    from probeflow_eval.core._command import with_default
+    from probeflow_eval.demos.collect import _COLLECT_DEFAULTS
+
+    return typer.Option(None, flag, help=with_default(text, _COLLECT_DEFAULTS[name]))
+
+
+@boundary
+def collect_command(
+    suite: str | None = _collect_option("suite", "--suite", "env suite"),
+    tasks: str = typer.Option(..., "--tasks", help="comma-separated tasks or groups, or 'all'"),
+    episodes: int | None = _collect_option("episodes", "--episodes", "demonstrations per task"),
+    style: str | None = _collect_option(
+        "style",
+        "--style",
+        "expert style: scripted (one mode), or multimodal: "
+        "wall_detour (MetaWorld's walls), bowl_rim (libero_spatial), via_point",
+    ),
+    seed: int | None = _collect_option(
+        "seed", "--seed", "collection seed (demo scenes never overlap evaluation scenes)"
+    ),
+    max_steps: int | None = _collect_option("max_episode_steps", "--max-steps", "step limit per demonstration"),
+    first_scene: int | None = _collect_option(
+        "first_scene",
+        "--first-scene",
+        "scene of the first demo; LIBERO: 10 holds out the init states 0-9 that evaluation episodes 0-9 use",
+    ),
+    workers: int = typer.Option(
+        1, "--workers", help="tasks collected in parallel processes (the data do not depend on it)"
+    ),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        help="dataset directory to write; rerunning the command on an unfinished "
+        "one (no meta.json) keeps its finished tasks",
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace a dataset already at --out, or start an unfinished one over"
+    ),
+) -> None:
+    """Roll out scripted experts into a demonstration dataset (one .npz per task + meta.json).
+
+    Ctrl-C or SIGTERM stops it within seconds (exit 130 / 143), keeping the tasks already written."""
+    from probeflow_eval.demos.collect import CollectConfig, CollectInterrupted, collect
+
+    config = CollectConfig.resolve(
+        tasks,
+        suite=suite,
+        episodes=episodes,
+        style=style,
+        seed=seed,
+        max_episode_steps=max_steps,
+        first_scene=first_scene,
+    )
+    try:
+        rates = collect(config, out, command=config.command(out, tasks), workers=workers, overwrite=overwrite)
+    except CollectInterrupted as stop:
+        typer.echo(f"{stop}; resume with: {config.command(out, tasks, workers)}", err=True)
+        raise typer.Exit(stop.exit_code) from None
+    console().print("expert success: " + ", ".join(f"{t} {r:.2f}" for t, r in rates.items()))
+
+
+@boundary
+def export_command(
+    policy: str = typer.Option(..., "--policy", help="checkpoint directory or bundled name"),
+    out: Path = typer.Option(..., "--out", help="directory to write (e.g. policies/<name> to bundle it)"),
+    dtype: str = typer.Option("float16", "--dtype", help="storage dtype of the weights: float32, float16, bfloat16"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace a checkpoint already at --out (never the source)"
+    ),
+) -> None:
+    """Copy a checkpoint with its weights stored in a smaller dtype (bundled policies use float16)."""
+    from probeflow_eval.policies import export_policy
+
+    path = export_policy(policy, out, weights_dtype=dtype, overwrite=overwrite)
+    size = sum(f.stat().st_size for f in path.iterdir()) / 1e6
+    console().print(f"wrote {path} ({size:.1f} MB, weights {dtype})")

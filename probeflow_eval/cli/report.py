@@ -1,0 +1,59 @@
+"""``report markdown`` and ``report experts``: reports rebuilt from stored results."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from probeflow_eval.cli._common import boundary
+
+
+@boundary
+def report_markdown_command(
+    runs: list[Path] = typer.Argument(..., help="run directories written by `probeflow-eval run`"),
+    out: Path = typer.Option(Path("report.md"), "--out", help="markdown file; PNG plots are written beside it"),
+    title: str | None = typer.Option(None, "--title", help="the report's heading  \\[default: probeflow-eval report]"),
+    fidelity: Path | None = typer.Option(
+        None,
+        "--fidelity",
+        help="JSON from `probeflow-eval fidelity --out`: adds "
+        "offline chunk error next to closed-loop success, with the rank correlation",
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a report (and its PNGs) already at --out"),
+) -> None:
+    """Paper-style tables (and plots, with the `plots` extra) from stored results only; of a `recommend` output
+    directory, its whole story (offline screen, closed-loop evidence, the decision)."""
+    from probeflow_eval.report.markdown import write_markdown
+
+    if len(runs) == 1 and (runs[0] / "recommend.json").is_file():
+        from probeflow_eval.recommend.report import write_report
+
+        if fidelity is not None or title is not None:
+            raise ValueError("a recommend directory's report takes no --fidelity or --title (it has its own)")
+        from probeflow_eval.core._command import command_line
+
+        line = command_line("report markdown", [("--out", out)], [runs[0]])
+        typer.echo(f"wrote {write_report(runs[0], out, overwrite=overwrite, command=line)}")
+        return
+
+    given = {"title": title} if title is not None else {}  # the default lives in write_markdown
+    path = write_markdown(list(runs), out, fidelity=fidelity, overwrite=overwrite, **given)
+    typer.echo(f"wrote {path}")
+
+
+@boundary
+def report_experts_command(
+    data: list[Path] = typer.Argument(
+        ..., help="demonstration dataset directories written by `probeflow-eval collect`"
+    ),
+    out: Path | None = typer.Option(None, "--out", help="markdown file to write (default: print)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a file already at --out"),
+) -> None:
+    """Expert success per task, and per mode for multimodal styles, from stored demonstrations."""
+    from probeflow_eval.report.markdown import expert_table, write_experts
+
+    if out is None:
+        typer.echo(expert_table(list(data)))
+        return
+    typer.echo(f"wrote {write_experts(list(data), out, overwrite=overwrite)}")

@@ -45,7 +45,7 @@ def test_resolve_takes_exactly_the_fields_and_parses_each_raw_value_by_its_decla
     assert [name for name, *_ in run_settings()] == FIELDS
     config = RunConfig.resolve(tasks="reach-wall-v3", seeds="0,2", solvers=["euler:n=3"], episodes=2)
     assert config.tasks == ("reach-wall-v3",) and config.seeds == (0, 2) and config.specs == ("euler:n=3",)
-    with pytest.raises(TypeError, match="unknown setting"):
+    with pytest.raises(TypeError, match="no setting"):
         RunConfig.resolve(episode=2)
     with pytest.raises(ValueError, match="list of solver specs"):
         RunConfig.resolve(solvers="euler:n=3")  # a string would be iterated by character
@@ -67,3 +67,16 @@ def test_the_reproducing_command_names_every_setting_back():
         tasks="reach-wall-v3", seeds="3", solvers=["euler:n=3"], latency="fixed:ms=20", execution="hold", control_hz=25
     ).command("runs/x")
     assert all(flag in realtime for name, flag, *_ in run_settings() if name in REALTIME)  # on: named back
+
+
+def test_train_takes_every_training_setting_its_config_declares():
+    from probeflow_eval.core._settings import declared
+    from probeflow_eval.demos.train import TrainConfig
+
+    options = _options("train")
+    assert [d.name for d in declared(TrainConfig)] == [f.name for f in dataclasses.fields(TrainConfig)]
+    for d in declared(TrainConfig):
+        assert set(d.flag.split("/")) <= set(options[d.name].opts + options[d.name].secondary_opts), d.name
+        assert options[d.name].default is None  # not given: TrainConfig's default, shown in the help
+    config = TrainConfig.resolve(tasks="reach-v3,push-v3", state_keys="robot0_eef_pos", steps=3, progress=None)
+    assert config.tasks == ("reach-v3", "push-v3") and config.state_keys == ("robot0_eef_pos",) and config.progress

@@ -105,17 +105,19 @@ def _exit_code(err: BaseException) -> int:
 RUN_PANEL = "Run settings (each declared once, on its RunConfig field)"
 
 
-def run_flags(
-    *, exclude: tuple[str, ...] = (), only: tuple[str, ...] | None = None
+def config_flags(
+    config: type, *, exclude: tuple[str, ...] = (), only: tuple[str, ...] | None = None, panel: str | None = None
 ) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """The command takes every run setting (``RunConfig``'s fields, each declaring its flag, type, help and default
-    once, in run/config.py) but ``exclude`` (or just those in ``only``) as a flag, and receives them as one
-    ``settings`` dict of raw values (None: not given). A new run setting is a new field: every command using this
-    gets it."""
+    """The command takes every setting declared on the dataclass ``config`` (``core._settings.setting``: flag,
+    type, help and default once, on the field) but ``exclude`` (or just those in ``only``) as a flag, listed under
+    ``panel`` in --help, and receives them as one ``settings`` dict of raw values (None: not given) for the config's
+    ``resolve``. A new setting is a new field: every command using this gets its flag."""
     import inspect
     import typing
 
-    from probeflow_eval.run.config import run_settings
+    from probeflow_eval.core._settings import declared
+
+    chosen = [d for d in declared(config) if d.name not in exclude and (only is None or d.name in only)]
 
     def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
         hints = typing.get_type_hints(fn)
@@ -123,12 +125,11 @@ def run_flags(
         arguments = [p for p in own if isinstance(p.default, typer.models.ArgumentInfo)]
         flags = [
             inspect.Parameter(
-                name,
+                d.name,
                 inspect.Parameter.KEYWORD_ONLY,
-                default=typer.Option(None, flag, help=text, rich_help_panel=RUN_PANEL),
+                default=typer.Option(None, d.flag, help=d.help, rich_help_panel=panel),
             )
-            for name, flag, _, text in run_settings()
-            if name not in exclude and (only is None or name in only)
+            for d in chosen
         ]
         params = [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in arguments]
         params += flags + [p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own if p not in arguments]
@@ -139,11 +140,19 @@ def run_flags(
             return fn(settings=settings, **kwargs)
 
         command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
-        kinds = {name: kind for name, _, kind, _ in run_settings()}
-        command.__annotations__ = {**hints, **{p.name: kinds[p.name] | None for p in flags}}
+        command.__annotations__ = {**hints, **{d.name: d.cli | None for d in chosen}}
         return command
 
     return wrap
+
+
+def run_flags(
+    *, exclude: tuple[str, ...] = (), only: tuple[str, ...] | None = None
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """:func:`config_flags` of ``RunConfig``: a command's run settings, declared on its fields in run/config.py."""
+    from probeflow_eval.run.config import RunConfig
+
+    return config_flags(RunConfig, exclude=exclude, only=only, panel=RUN_PANEL)
 
 
 def _run_option(name: str) -> object:

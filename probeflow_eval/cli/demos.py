@@ -2,56 +2,29 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
 
 import typer
 
-from probeflow_eval.cli._common import boundary
+from probeflow_eval.cli._common import boundary, config_flags
 from probeflow_eval.core._progress import console
 
 
-def _train_option(name: str, text: str) -> Any:
-    """A ``train`` option ``--name``: None is "not given", and the help shows TrainConfig's default for ``name``."""
-
-    from probeflow_eval.core._command import with_default
+def _train_flags(fn: Any) -> Any:
     from probeflow_eval.demos.train import TrainConfig
 
-    default = {f.name: f.default for f in dataclasses.fields(TrainConfig)}[name]
-    return typer.Option(None, "--" + name.replace("_", "-"), help=with_default(text, default).strip())
+    return config_flags(TrainConfig, panel="Training settings (each declared once, on its TrainConfig field)")(fn)
 
 
 @boundary
+@_train_flags
 def train_command(
+    settings: dict[str, Any],
     data: Path = typer.Option(..., "--data", help="demonstration dataset directory (from `probeflow-eval collect`)"),
     out: Path = typer.Option(..., "--out", help="checkpoint directory to write"),
-    tasks: str | None = typer.Option(None, "--tasks", help="comma-separated tasks to train on (default: all)"),
-    state_keys: str | None = typer.Option(
-        None,
-        "--state-keys",
-        help="comma-separated regexes over the state's slice "
-        "names (meta.json state_layout) to train on, e.g. 'robot0_eef_pos,robot0_gripper_qpos,.*_pos' "
-        "(default: the whole state)",
-    ),
-    steps: int | None = _train_option("steps", "optimiser iterations"),
-    seed: int | None = _train_option("seed", "seed for weights, batches and noise"),
-    horizon: int | None = _train_option("horizon", "action chunk length H"),
-    n_action_steps: int | None = _train_option("n_action_steps", "actions executed per chunk K"),
-    arch: str | None = _train_option("arch", "velocity head: film_mlp or dit"),
-    width: int | None = _train_option("width", "head and encoder width"),
-    blocks: int | None = _train_option("blocks", "residual blocks (film_mlp) or layers (dit)"),
-    batch_size: int | None = _train_option("batch_size", ""),
-    lr: float | None = _train_option("lr", "peak AdamW learning rate (cosine decay)"),
-    weight_decay: float | None = _train_option("weight_decay", ""),
-    warmup_steps: int | None = _train_option("warmup_steps", ""),
-    grad_clip: float | None = _train_option("grad_clip", "max gradient norm; 0 disables"),
-    t_sampling: str | None = _train_option("t_sampling", "uniform, beta or logit_normal"),
-    use_task_id: bool | None = typer.Option(None, "--task-id/--no-task-id", help="learned task embedding"),
-    device: str | None = _train_option("device", "torch device, e.g. cpu or cuda"),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads"),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bar with the loss"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a checkpoint already at --out"),
 ) -> None:
     """Train a flow-matching policy on demonstrations and save a checkpoint (unset options: TrainConfig's defaults)."""
@@ -66,26 +39,7 @@ def train_command(
         set_single_thread()
     else:
         torch.set_num_threads(threads)
-    config = TrainConfig.resolve(
-        tasks=tasks,
-        state_keys=state_keys,
-        steps=steps,
-        seed=seed,
-        horizon=horizon,
-        n_action_steps=n_action_steps,
-        arch=arch,
-        width=width,
-        blocks=blocks,
-        batch_size=batch_size,
-        lr=lr,
-        weight_decay=weight_decay,
-        warmup_steps=warmup_steps,
-        grad_clip=grad_clip,
-        t_sampling=t_sampling,
-        use_task_id=use_task_id,
-        device=device,
-        progress=progress,
-    )
+    config = TrainConfig.resolve(**settings)
     path = train_policy(data, out, config, overwrite=overwrite)
 
     summary = json.loads((path / "config.json").read_text())["training"]

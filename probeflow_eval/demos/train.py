@@ -23,6 +23,7 @@ import torch.nn.functional as F
 import probeflow_eval
 from probeflow_eval.core._checks import is_int
 from probeflow_eval.core._command import command_line
+from probeflow_eval.core._settings import parse_given, setting
 from probeflow_eval.demos.data import DemoDataset, load_dataset
 from probeflow_eval.policies.checkpoint import PolicyConfig, check_checkpoint_out, check_device, save_policy
 from probeflow_eval.policies.models import ARCHITECTURES, EncoderConfig, ModelConfig, ReferenceFlowModel, build_model
@@ -39,26 +40,36 @@ EVAL_EXAMPLES = 4096
 class TrainConfig:
     """One training run. Validated on construction; stored in the checkpoint's config.json."""
 
-    tasks: tuple[str, ...] | None = None  #: None: every task in the dataset
+    tasks: tuple[str, ...] | None = setting(
+        None, "--tasks", "comma-separated tasks to train on (default: all)", parse=lambda raw, _: _task_names(raw)
+    )
     #: regexes over the dataset's state-slice names (``meta.json`` ``state_layout``); a slice is kept when one
     #: matches its whole name, e.g. ``("robot0_eef_pos", "robot0_gripper_qpos", ".*_pos")``. None: the whole state
-    state_keys: tuple[str, ...] | None = None
-    use_task_id: bool = True  #: a learned task embedding (multi-task); ignored for one task
-    horizon: int = 16
-    n_action_steps: int = 8
-    arch: str = "film_mlp"
-    width: int = 256
-    blocks: int = 4
-    steps: int = 5000
-    batch_size: int = 256
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    warmup_steps: int = 200
-    grad_clip: float = 1.0  #: max global grad norm; 0 disables
-    t_sampling: str = "uniform"
-    seed: int = 0
-    device: str = "cpu"
-    progress: bool = True  #: show a progress bar with the loss
+    state_keys: tuple[str, ...] | None = setting(
+        None,
+        "--state-keys",
+        "comma-separated regexes over the state's slice names (meta.json state_layout) to train on, e.g. "
+        "'robot0_eef_pos,robot0_gripper_qpos,.*_pos' (default: the whole state)",
+        parse=lambda raw, _: tuple(k.strip() for k in raw.split(",")) if isinstance(raw, str) else raw,
+    )
+    use_task_id: bool = setting(
+        True, "--task-id/--no-task-id", "learned task embedding (multi-task; ignored for one task)", cli=bool
+    )
+    horizon: int = setting(16, "--horizon", "action chunk length H", cli=int)
+    n_action_steps: int = setting(8, "--n-action-steps", "actions executed per chunk K", cli=int)
+    arch: str = setting("film_mlp", "--arch", "velocity head: film_mlp or dit")
+    width: int = setting(256, "--width", "head and encoder width", cli=int)
+    blocks: int = setting(4, "--blocks", "residual blocks (film_mlp) or layers (dit)", cli=int)
+    steps: int = setting(5000, "--steps", "optimiser iterations", cli=int)
+    batch_size: int = setting(256, "--batch-size", "", cli=int)
+    lr: float = setting(1e-3, "--lr", "peak AdamW learning rate (cosine decay)", cli=float)
+    weight_decay: float = setting(1e-4, "--weight-decay", "", cli=float)
+    warmup_steps: int = setting(200, "--warmup-steps", "", cli=int)
+    grad_clip: float = setting(1.0, "--grad-clip", "max gradient norm; 0 disables", cli=float)
+    t_sampling: str = setting("uniform", "--t-sampling", "uniform, beta or logit_normal")
+    seed: int = setting(0, "--seed", "seed for weights, batches and noise", cli=int)
+    device: str = setting("cpu", "--device", "torch device, e.g. cpu or cuda")
+    progress: bool = setting(True, "--progress/--no-progress", "progress bar with the loss", cli=bool)
 
     def __post_init__(self) -> None:
         if self.tasks is not None:
@@ -113,14 +124,10 @@ class TrainConfig:
         self.model_config(state_dim=1, action_dim=1, n_tasks=0)  # arch name and width/blocks fit the head
 
     @classmethod
-    def resolve(cls, *, tasks: str | None = None, state_keys: str | None = None, **given: Any) -> TrainConfig:
+    def resolve(cls, **raw: Any) -> TrainConfig:
         """CLI values -> a config: ``tasks`` and ``state_keys`` are comma lists; a None is "not given" and takes the
         field's default."""
-        task_list = None if tasks is None else tuple(t.strip() for t in tasks.split(","))
-        if task_list is not None and not all(task_list):
-            raise ValueError(f"--tasks must be comma-separated task names, got {tasks!r}")
-        keys = None if state_keys is None else tuple(k.strip() for k in state_keys.split(","))
-        return cls(tasks=task_list, state_keys=keys, **{k: v for k, v in given.items() if v is not None})
+        return cls(**parse_given(cls, raw))
 
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
@@ -445,3 +452,11 @@ def _model_card(path: Path, config: PolicyConfig) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _task_names(raw: str | tuple[str, ...]) -> tuple[str, ...]:
+    """``--tasks``: a comma list of task names; a name left empty is refused."""
+    names = tuple(n.strip() for n in raw.split(",")) if isinstance(raw, str) else tuple(raw)
+    if not all(names):
+        raise ValueError(f"--tasks must be comma-separated task names, got {raw!r}")
+    return names

@@ -17,6 +17,7 @@ from typing import Any
 
 from probeflow_eval.core._checks import is_int
 from probeflow_eval.core._command import command_line, with_default
+from probeflow_eval.core._settings import declared, parse_given, setting
 from probeflow_eval.solvers import Solver, canonical_spec, make_solver
 
 #: The paper's comparison set (Table I): fixed Euler 50/20/10/3, AB2-10, RK45 and ProbeFlow's defaults.
@@ -52,16 +53,6 @@ def check_number(
         bound = f"{'>' if open_low else '>='} {low:g}" + ("" if high is None else f" and <= {high:g}")
         raise ValueError(f"{what} must be {bound}{f' {unit}' if unit else ''} (a finite number), got {value!r}")
     return number
-
-
-def _field(default: Any, flag: str, help: str, *, cli: Any = str, parse: Any = None, **kwargs: Any) -> Any:
-    """A run setting, declared once: its default, flag, help, the type its flag takes on the command line
-    (``cli``), and ``parse(raw, suite)`` turning a raw value (a comma list, a spec string) into the field's value.
-    ``RunConfig.resolve``, every command that takes run flags (``cli.run_flags``), the reproducing command line and
-    the manifest are derived from these; adding a setting is a field and its use."""
-    return dataclasses.field(
-        default=default, metadata={"flag": flag, "help": help, "cli": cli, "parse": parse}, **kwargs
-    )
 
 
 def _parse_tasks(raw: str | Sequence[str], suite: Any) -> tuple[str, ...]:
@@ -101,61 +92,61 @@ class RunConfig:
     ``max_steps`` None the suite's step limit.
     """
 
-    suite: str = _field("metaworld_mt50", "--suite", "env suite")
-    tasks: tuple[str, ...] = _field(
+    suite: str = setting("metaworld_mt50", "--suite", "env suite")
+    tasks: tuple[str, ...] = setting(
         (),
         "--tasks",
         "comma-separated tasks or groups, or 'all' (default: the policy's "
         "tasks; all of the suite's for a language-conditioned policy)",
         parse=_parse_tasks,
     )
-    policy: str = _field(
+    policy: str = setting(
         "",
         "--policy",
         "a bundled policy name or a checkpoint directory (default: the first of "
         "the suite's bundled policies trained on every task asked for)",
     )
-    solvers: tuple[SolverChoice, ...] = _field(
+    solvers: tuple[SolverChoice, ...] = setting(
         tuple(SolverChoice.parse(s) for s in DEFAULT_SOLVERS),
         "--solver",
         "solver spec, repeatable (default: the paper's set)",
         cli=list[str],
         parse=_parse_solvers,
     )
-    episodes: int = _field(10, "--episodes", "episodes per task per seed", cli=int)
-    seeds: tuple[int, ...] = _field(
+    episodes: int = setting(10, "--episodes", "episodes per task per seed", cli=int)
+    seeds: tuple[int, ...] = setting(
         (),
         "--seeds",
         "comma-separated evaluation seeds (default: the protocol's; project 0-4, lerobot 1)",
         parse=lambda raw, _suite: _seeds(raw),
     )
-    max_steps: int | None = _field(
+    max_steps: int | None = setting(
         None,
         "--max-steps",
         "env step limit per episode (default: the protocol's for the suite; MetaWorld 500)",
         cli=int,
     )
-    batch: int = _field(
+    batch: int = setting(
         1,
         "--batch",
         "episodes of a unit in flight per worker behind one batched policy call (same records for per-sample "
         "solvers; chunk ms become the batched call's); 1: one at a time, the paper's latency setting",
         cli=int,
     )
-    protocol: str = _field(
+    protocol: str = setting(
         "",
         "--protocol",
         "evaluation protocol: budgets, render size, image timing, instructions, seeds "
         "(`probeflow-eval protocols`; default: lerobot for a lerobot: checkpoint, else project)",
     )
-    n_action_steps: int | None = _field(
+    n_action_steps: int | None = setting(
         None, "--n-action-steps", "actions executed per chunk (default: the policy's)", cli=int
     )
-    device: str = _field("cpu", "--device", "torch device")
-    videos: int = _field(
+    device: str = setting("cpu", "--device", "torch device")
+    videos: int = setting(
         0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)", cli=int
     )
-    record_chunks: bool = _field(
+    record_chunks: bool = setting(
         False,
         "--record-chunks",
         "store every chunk's encoder inputs and noise under chunks/, "
@@ -163,20 +154,20 @@ class RunConfig:
         cli=bool,
     )
 
-    latency: str = _field(
+    latency: str = setting(
         "none",
         "--latency",
         "latency model of a chunk's inference: none (the world waits), fixed:ms=M, "
         "linear:base_ms=B,per_call_ms=C, profile:NAME (`probeflow-eval latency-profiles`) or measured "
         "(this machine's clock: not reproducible); docs/realtime.md",
     )
-    execution: str = _field(
+    execution: str = setting(
         "sync",
         "--execution",
         "what the robot does while the policy thinks: sync (the world waits), hold[:mode=repeat|still], "
         "async or rtc[:beta=B] (real-time chunking); needs --latency for all but sync",
     )
-    control_hz: float | None = _field(
+    control_hz: float | None = setting(
         None,
         "--control-hz",
         "control rate of a real-time run, Hz (default: the simulator's own; MetaWorld 80, LIBERO 20)",
@@ -215,15 +206,9 @@ class RunConfig:
         """
         from probeflow_eval.envs import get_suite
 
-        unknown = sorted(set(raw) - set(_DEFAULTS))
-        if unknown:
-            raise TypeError(f"RunConfig.resolve got unknown setting(s): {', '.join(unknown)}")
-        given = {k: v for k, v in raw.items() if v is not None}
-        _refuse_empty_names(given)
-        suite_obj = get_suite(given.get("suite", _DEFAULTS["suite"]))  # an unknown suite is named before anything else
-        for f in dataclasses.fields(cls):
-            if f.name in given and f.metadata["parse"] is not None:
-                given[f.name] = f.metadata["parse"](given[f.name], suite_obj)
+        _refuse_empty_names({k: v for k, v in raw.items() if v is not None})
+        suite = get_suite(raw.get("suite") or _DEFAULTS["suite"])  # an unknown suite is named before anything else
+        given = parse_given(cls, raw, suite)
         return cls(**given)
 
     @classmethod
@@ -400,9 +385,7 @@ def flag_help(name: str) -> tuple[str, str]:
 def run_settings() -> list[tuple[str, str, Any, str]]:
     """Every run setting as the command line takes it: (field name, flag, the flag's type, help with its default),
     in declaration order."""
-    return [
-        (f.name, *flag_help(f.name)[:1], f.metadata["cli"], flag_help(f.name)[1]) for f in dataclasses.fields(RunConfig)
-    ]
+    return [(d.name, d.flag, d.cli, d.help) for d in declared(RunConfig)]
 
 
 def canonical_identity(config_json: dict[str, Any]) -> dict[str, Any]:

@@ -49,34 +49,17 @@ def train_command(
     )
 
 
-def _collect_option(name: str, flag: str, text: str) -> Any:
-    """A ``collect`` option: None is "not given", and the help shows CollectConfig's default for field ``name``."""
-    from probeflow_eval.core._command import with_default
-    from probeflow_eval.demos.collect import _COLLECT_DEFAULTS
+def _collect_flags(fn: Any) -> Any:
+    from probeflow_eval.demos.collect import CollectConfig
 
-    return typer.Option(None, flag, help=with_default(text, _COLLECT_DEFAULTS[name]))
+    return config_flags(CollectConfig, panel="Collection settings (each declared once, on its CollectConfig field)")(fn)
 
 
 @boundary
+@_collect_flags
 def collect_command(
-    suite: str | None = _collect_option("suite", "--suite", "env suite"),
+    settings: dict[str, Any],
     tasks: str = typer.Option(..., "--tasks", help="comma-separated tasks or groups, or 'all'"),
-    episodes: int | None = _collect_option("episodes", "--episodes", "demonstrations per task"),
-    style: str | None = _collect_option(
-        "style",
-        "--style",
-        "expert style: scripted (one mode), or multimodal: "
-        "wall_detour (MetaWorld's walls), bowl_rim (libero_spatial), via_point",
-    ),
-    seed: int | None = _collect_option(
-        "seed", "--seed", "collection seed (demo scenes never overlap evaluation scenes)"
-    ),
-    max_steps: int | None = _collect_option("max_episode_steps", "--max-steps", "step limit per demonstration"),
-    first_scene: int | None = _collect_option(
-        "first_scene",
-        "--first-scene",
-        "scene of the first demo; LIBERO: 10 holds out the init states 0-9 that evaluation episodes 0-9 use",
-    ),
     workers: int = typer.Option(
         1, "--workers", help="tasks collected in parallel processes (the data do not depend on it)"
     ),
@@ -95,15 +78,7 @@ def collect_command(
     Ctrl-C or SIGTERM stops it within seconds (exit 130 / 143), keeping the tasks already written."""
     from probeflow_eval.demos.collect import CollectConfig, CollectInterrupted, collect
 
-    config = CollectConfig.resolve(
-        tasks,
-        suite=suite,
-        episodes=episodes,
-        style=style,
-        seed=seed,
-        max_episode_steps=max_steps,
-        first_scene=first_scene,
-    )
+    config = CollectConfig.resolve(tasks, **settings)
     try:
         rates = collect(config, out, command=config.command(out, tasks), workers=workers, overwrite=overwrite)
     except CollectInterrupted as stop:

@@ -35,6 +35,7 @@ import numpy as np
 from probeflow_eval.core._io import OutputError, check_output_dir, make_dir, refuse_link, write_text
 from probeflow_eval.core._process import WorkerSlot, die_with_parent, listen, reap, worker_signals
 from probeflow_eval.core._progress import progress_bar
+from probeflow_eval.core._settings import parse_given, setting
 from probeflow_eval.demos.data import TaskDemos, write_meta, write_task_demos
 from probeflow_eval.demos.experts import EXPERT_STYLES, make_expert
 
@@ -53,15 +54,25 @@ class CollectConfig:
     """One collection, stored in ``collect.json`` and ``meta.json``. Each field's default is the one default of
     its setting (the CLI passes None, "not given"; :meth:`resolve` fills it); ``tasks`` must be given."""
 
-    suite: str = "metaworld_mt50"
-    tasks: tuple[str, ...] = ()
-    episodes: int = 50
-    style: str = "via_point"
-    seed: int = 0
-    max_episode_steps: int = 500
+    suite: str = setting("metaworld_mt50", "--suite", "env suite")
+    tasks: tuple[str, ...] = ()  #: ``--tasks`` (required), resolved against the suite by :meth:`resolve`
+    episodes: int = setting(50, "--episodes", "demonstrations per task", cli=int)
+    style: str = setting(
+        "via_point",
+        "--style",
+        "expert style: scripted (one mode), or multimodal: wall_detour (MetaWorld's walls), bowl_rim "
+        "(libero_spatial), via_point",
+    )
+    seed: int = setting(0, "--seed", "collection seed (demo scenes never overlap evaluation scenes)", cli=int)
+    max_episode_steps: int = setting(500, "--max-steps", "step limit per demonstration", cli=int)
     #: scene index of the first demonstration. LIBERO has 50 fixed init states per task (init state = seed % 50)
     #: and evaluation episode ``i`` uses init state ``i``: ``first_scene=10`` keeps demos off episodes 0-9.
-    first_scene: int = 0
+    first_scene: int = setting(
+        0,
+        "--first-scene",
+        "scene of the first demo; LIBERO: 10 holds out the init states 0-9 that evaluation episodes 0-9 use",
+        cli=int,
+    )
 
     def __post_init__(self) -> None:
         from probeflow_eval.run.config import MAX_EPISODE_STEPS, MAX_EPISODES, MAX_SEED, check_int
@@ -80,7 +91,7 @@ class CollectConfig:
         given" and takes the field's default."""
         from probeflow_eval.envs import resolve_tasks
 
-        options = {k: v for k, v in given.items() if v is not None}
+        options = parse_given(cls, given)
         suite = options.get("suite", _COLLECT_DEFAULTS["suite"])
         return cls(**{**options, "tasks": tuple(resolve_tasks(suite, selection))})
 

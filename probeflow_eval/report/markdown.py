@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import math
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
@@ -17,10 +18,13 @@ from probeflow_eval.results.aggregate import (
     Analysis,
     NoSharedSolver,
     OfflineComparison,
+    RealtimeRow,
+    RunSetting,
     SolverSummary,
     analyze,
     euler_steps,
     expert_success,
+    realtime_rows,
     solver_family,
 )
 from probeflow_eval.results.records import EpisodeRecord
@@ -31,6 +35,7 @@ from probeflow_eval.results.tables import (
     markdown_table,
     offline_table,
     per_task_table,
+    realtime_table,
     similarity_table,
     verdict_text,
 )
@@ -38,20 +43,49 @@ from probeflow_eval.run.rundir import labels_of, read_run
 
 
 def load_runs(run_dirs: list[Path]) -> tuple[list[EpisodeRecord], list[dict[str, Any]]]:
-    """All episode records and manifests of the given run directories; a duplicate episode is an error."""
-    records, manifests, seen = [], [], {}
+    """All episode records and manifests of the given run directories; a duplicate episode is an error. Runs made
+    under different real-time settings (``--latency``/``--execution``) are refused here: :func:`load_settings`
+    keeps them apart."""
+    groups, manifests = load_settings(run_dirs)
+    if len(groups) > 1:
+        listed = ", ".join(f"{r} ({describe_setting(run_setting(m))})" for r, m in zip(run_dirs, manifests))
+        raise ValueError(f"these runs used different real-time settings and cannot be pooled: {listed}")
+    return groups[0][1], manifests
+
+
+def load_settings(run_dirs: list[Path]) -> tuple[list[tuple[RunSetting, list[EpisodeRecord]]], list[dict[str, Any]]]:
+    """The records of the given run directories grouped by the real-time setting each run was made under (the
+    first run's setting first), and every manifest. A duplicate episode within one setting is an error; across
+    settings the same episode is the comparison (synchronous against real-time)."""
+    groups: dict[RunSetting, list[EpisodeRecord]] = {}
+    manifests, seen = [], {}
     for run in run_dirs:
         manifest, recs = read_run(run)
         manifests.append(manifest)
+        setting = run_setting(manifest)
         for r in recs:
-            if r.key() in seen:
-                raise ValueError(f"episode {r.key()} appears in both {seen[r.key()]} and {run}")
-            seen[r.key()] = run
-            records.append(r)
+            key = (setting, r.key())
+            if key in seen:
+                raise ValueError(f"episode {r.key()} appears in both {seen[key]} and {run}")
+            seen[key] = run
+            groups.setdefault(setting, []).append(r)
     check_one_protocol(manifests, run_dirs)
-    if not records:
+    if not groups:
         raise ValueError(f"no finished episodes in {', '.join(map(str, run_dirs))}")
-    return records, manifests
+    return list(groups.items()), manifests
+
+
+def run_setting(manifest: dict[str, Any]) -> RunSetting:
+    """The real-time setting of a run; a manifest without one (every run made before real-time runs, and every
+    synchronous run) is the synchronous loop."""
+    config = manifest["config"]
+    return RunSetting(
+        str(config.get("latency", "none")), str(config.get("execution", "sync")), config.get("control_hz")
+    )
+
+
+def describe_setting(setting: RunSetting) -> str:
+    return f"--latency {setting.describe()} --execution {setting.execution}"
 
 
 def _labels(manifests: list[dict[str, Any]]) -> dict[str, str]:
@@ -83,14 +117,16 @@ def write_markdown(
     are the figures drawn, and all files are written together, so a failure leaves none of them half made.
     """
     out = Path(out)
-    records, manifests = load_runs(run_dirs)
+    groups, manifests = load_settings(run_dirs)
+    records = groups[0][1]  # the main tables: the first run's setting; the real-time section compares them all
     offline = read_fidelity(fidelity) if fidelity is not None else None
     partition = _partition(manifests[0]["config"]["suite"])
     try:
         stats = analyze(records, _labels(manifests), partition, offline["rows"] if offline is not None else None)
     except NoSharedSolver as err:
         raise ValueError(f"--fidelity {fidelity}: {err}") from None
-    figures, notes = _figure_plan(records, stats, out) if plots else ([], [])
+    realtime = realtime_rows(groups, _labels(manifests))
+    figures, notes = _figure_plan(records, stats, out, realtime) if plots else ([], [])
     _check_report_outputs([out, *(f.path for f in figures)], run_dirs, fidelity, overwrite)
     text = _markdown(
         run_dirs,
@@ -104,6 +140,7 @@ def write_markdown(
         offline,
         [(f.caption, f.path) for f in figures],
         notes,
+        _realtime_section(realtime, groups),
     )
     pngs = {f.path: _png(f) for f in figures}
     make_dir(out.parent)
@@ -143,6 +180,7 @@ def _markdown(
     offline: dict[str, Any] | None,
     figures: list[tuple[str, Path]],
     notes: list[str],
+    realtime: list[str],
 ) -> str:
     command = command_line(
         "report markdown",
@@ -177,6 +215,7 @@ def _markdown(
         "",
         *(["## ProbeFlow's probe similarity S and step allocation N", "", similarity, ""] if similarity else []),
         *(_offline_section(stats.offline, fidelity, offline) if stats.offline is not None else []),
+        *realtime,
         *[f"![{name}]({path.name})" for name, path in figures],
         *([""] + notes if notes else []),
         "",
@@ -279,6 +318,30 @@ def _partition(suite: str) -> dict[str, list[str]]:
         return {}
 
 
+def _realtime_section(rows: list[RealtimeRow], groups: list[tuple[RunSetting, list[EpisodeRecord]]]) -> list[str]:
+    """The real-time rows beside the synchronous ones; nothing when every run is synchronous."""
+    if not rows:
+        return []
+    main = groups[0][0]
+    pooled = (
+        f"The tables above are of the runs under `{describe_setting(main)}` (the first run's setting). "
+        if len(groups) > 1
+        else ""
+    )
+    return [
+        "## Real time (the world moves while the policy thinks)",
+        "",
+        f"{pooled}Delay: the mean over chunks of the control steps each chunk's inference took under the run's "
+        "latency model (`chunk_delay`; the first chunk of an episode is computed before the world moves, so its "
+        "delay is recorded but not paid). Δ vs sync: success difference against the same solver's synchronous "
+        "row on the episodes both ran (same scenes and noise), the episodes only one of them solved, and "
+        "McNemar's exact test. docs/realtime.md says what each strategy does.",
+        "",
+        realtime_table(rows),
+        "",
+    ]
+
+
 def _group_section(stats: Analysis, partition: dict[str, list[str]], tasks: set[str]) -> list[str]:
     table = group_table(stats.groups, partition, tasks)
     if not table:
@@ -369,7 +432,9 @@ class _Figure:
     draw: Callable[[Any], Any]  #: pyplot -> the figure
 
 
-def _figure_plan(records: list[EpisodeRecord], stats: Analysis, out: Path) -> tuple[list[_Figure], list[str]]:
+def _figure_plan(
+    records: list[EpisodeRecord], stats: Analysis, out: Path, realtime: list[RealtimeRow] = ()
+) -> tuple[list[_Figure], list[str]]:
     """The figures (none without matplotlib, the `plots` extra) and notes on figures left out; drawn later, so
     their paths are checked with the report's before any work."""
     try:
@@ -414,7 +479,36 @@ def _figure_plan(records: list[EpisodeRecord], stats: Analysis, out: Path) -> tu
     sweep = _probe_dt_sweep(summaries)
     if sweep:
         made.append(_Figure("probe_dt ablation", beside("_probe_dt"), partial(_probe_dt_plot, sweep=sweep)))
+    if realtime:
+        made.append(_Figure("success vs delay", beside("_delay"), partial(_delay_plot, rows=list(realtime))))
     return made, notes
+
+
+def _delay_plot(plt: Any, rows: list[RealtimeRow]) -> Any:
+    """Success against the mean delay (control steps per chunk): one curve per solver and execution strategy, each
+    starting from the solver's synchronous row at delay 0 where the runs hold one."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    sync = {r.summary.solver: r for r in rows if not r.setting.realtime}
+    curves: dict[tuple[str, str], list[RealtimeRow]] = {}
+    for r in rows:
+        if r.setting.realtime:
+            curves.setdefault((r.summary.solver, r.setting.execution), []).append(r)
+    for (solver, execution), members in curves.items():
+        points = sorted((((0.0 if math.isnan(m.delay) else m.delay), m) for m in members), key=lambda p: p[0])
+        if solver in sync:
+            points.insert(0, (0.0, sync[solver]))
+        ax.plot(
+            [x for x, _ in points],
+            [100 * m.summary.success_mean for _, m in points],
+            "o-",
+            label=f"{members[0].summary.label} ({execution})",
+        )
+    ax.legend(fontsize=7, loc="best")
+    ax.set_xlabel("mean delay per chunk (control steps; 0: the synchronous loop)")
+    ax.set_ylabel("success % (mean over seeds)")
+    ax.set_title("Success vs inference delay, per solver and execution strategy")
+    ax.grid(alpha=0.3)
+    return fig
 
 
 def _pareto_plot(plt: Any, summaries: list[SolverSummary], dominated: set[str]) -> Any:

@@ -203,15 +203,23 @@ class Paired:
 
 def paired(records: Iterable[EpisodeRecord], a: str, b: str) -> Paired:
     """Compare solvers ``a`` and ``b`` (canonical specs) episode by episode."""
-    outcome: dict[str, dict[tuple, bool]] = {a: {}, b: {}}
-    for r in filter(is_outcome, records):
-        if r.solver in outcome:
-            outcome[r.solver][(r.suite, r.task, r.seed, r.episode)] = r.success
-    shared = outcome[a].keys() & outcome[b].keys()
-    a_only = sum(outcome[a][k] and not outcome[b][k] for k in shared)
-    b_only = sum(outcome[b][k] and not outcome[a][k] for k in shared)
+    records = list(records)
+    return paired_sets([r for r in records if r.solver == a], [r for r in records if r.solver == b])
+
+
+def paired_sets(a: Iterable[EpisodeRecord], b: Iterable[EpisodeRecord]) -> Paired:
+    """Two sets of records compared on the episodes (suite, task, seed, episode) both hold: two solvers of one
+    run, or one solver under two run settings (synchronous against real-time)."""
+    outcome_a, outcome_b = _outcomes(a), _outcomes(b)
+    shared = outcome_a.keys() & outcome_b.keys()
+    a_only = sum(outcome_a[k] and not outcome_b[k] for k in shared)
+    b_only = sum(outcome_b[k] and not outcome_a[k] for k in shared)
     diff = (a_only - b_only) / len(shared) if shared else math.nan
     return Paired(len(shared), a_only, b_only, diff, mcnemar_exact(a_only, b_only))
+
+
+def _outcomes(records: Iterable[EpisodeRecord]) -> dict[tuple, bool]:
+    return {(r.suite, r.task, r.seed, r.episode): r.success for r in filter(is_outcome, records)}
 
 
 def mcnemar_exact(b: int, c: int) -> float:
@@ -412,6 +420,61 @@ def analyze(
         verdict(summaries, records),
         offline_vs_closed_loop(summaries, offline) if offline is not None else None,
     )
+
+
+# ------------------------------------------------------------------ real-time runs against the synchronous loop
+@dataclasses.dataclass(frozen=True)
+class RunSetting:
+    """The real-time settings a run was made under (``run --latency/--execution/--control-hz``): runs that differ
+    only in these evaluate the same episodes, and a report compares them."""
+
+    latency: str = "none"
+    execution: str = "sync"
+    control_hz: float | None = None  #: None: the simulator's own control period
+
+    @property
+    def realtime(self) -> bool:
+        return self.latency != "none"
+
+    def describe(self) -> str:
+        return self.latency + (f" @ {self.control_hz:g} Hz" if self.control_hz is not None else "")
+
+
+@dataclasses.dataclass(frozen=True)
+class RealtimeRow:
+    """One solver under one run setting, beside the same solver's synchronous row when the runs hold one."""
+
+    summary: SolverSummary
+    setting: RunSetting
+    delay: float  #: mean control steps per chunk (``chunk_delay``); NaN for the synchronous loop (none recorded)
+    versus_sync: Paired | None  #: this row against the synchronous row, episode by episode (None: none, or it is)
+
+
+def mean_delay(records: Iterable[EpisodeRecord]) -> float:
+    """Mean of ``chunk_delay`` over every chunk of every episode with an outcome; NaN when none was recorded."""
+    delays = [d for r in filter(is_outcome, records) for d in r.chunk_delay]
+    return float(np.mean(delays)) if delays else math.nan
+
+
+def realtime_rows(
+    groups: Sequence[tuple[RunSetting, list[EpisodeRecord]]], labels: Mapping[str, str]
+) -> list[RealtimeRow]:
+    """Per solver (in ``labels``' order), its synchronous row first, then its row under each real-time setting
+    with the difference against the synchronous row and McNemar's test; empty when no setting is real-time."""
+    if not any(setting.realtime for setting, _ in groups):
+        return []
+    sync = next((recs for setting, recs in groups if not setting.realtime), None)
+    rows = []
+    for spec in labels:
+        for setting, recs in sorted(groups, key=lambda g: g[0].realtime):  # the synchronous row first
+            mine = [r for r in recs if r.solver == spec]
+            if not mine:
+                continue
+            versus = None
+            if setting.realtime and sync is not None and any(r.solver == spec for r in sync):
+                versus = paired_sets(mine, [r for r in sync if r.solver == spec])
+            rows.append(RealtimeRow(summarize(mine, labels)[0], setting, mean_delay(mine), versus))
+    return rows
 
 
 # ------------------------------------------------------------------ the experts of demonstration datasets

@@ -11,6 +11,7 @@ from probeflow_eval.results.aggregate import (
     ExpertSuccess,
     GroupSummary,
     OfflineComparison,
+    RealtimeRow,
     SolverSummary,
     Verdict,
 )
@@ -210,5 +211,29 @@ def expert_success_table(datasets: Iterable[tuple[str, str, ExpertSuccess]]) -> 
         lines.append(
             f"| `{name}` | `{style}` | **all** | | **{e.successes}/{e.episodes} "
             f"({100 * e.successes / max(e.episodes, 1):.1f}%)** | |"
+        )
+    return "\n".join(lines)
+
+
+def realtime_table(rows: list[RealtimeRow]) -> str:
+    """Each solver's synchronous row, then its real-time rows: the latency model, the execution strategy, the mean
+    delay per chunk in control steps, success, and (against the synchronous row, on the episodes both ran) the
+    difference in points, the episodes only one solved, and McNemar's exact p."""
+    lines = [
+        "| Method | Latency | Execution | Delay (control steps per chunk) | Success % (mean ± std over seeds) "
+        "| 95% CI | Δ vs sync (points) | Only this / only sync | McNemar p |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        s, test = row.summary, row.versus_sync
+        lo, hi = s.success_ci95
+        versus = (
+            f"{100 * test.difference:+.1f} | {test.a_only} / {test.b_only} | {test.p_value:.2g}"
+            if test is not None
+            else "- | - | -"
+        )
+        lines.append(
+            f"| `{s.label}` | `{row.setting.describe()}` | `{row.setting.execution}` | {_or_dash(row.delay)} "
+            f"| {100 * s.success_mean:.1f} ± {_std(s)} | {100 * lo:.0f}–{100 * hi:.0f} | {versus} |"
         )
     return "\n".join(lines)

@@ -1,0 +1,139 @@
+"""Reports of real-time runs (issue 27): per solver the latency model, the execution strategy, the mean delay per
+chunk (from ``chunk_delay``) and success, each beside the solver's synchronous row with the paired difference and
+McNemar's test; ``sweep latency`` (one run directory per latency) and its success-against-delay plot.
+
+Runs are tiny (as in tests/test_realtime.py): ``metaworld_wall_multimodal`` on reach-wall-v3, one episode of 40
+steps; MetaWorld's control period is 12.5 ms, so ``fixed:ms=50`` is a delay of 4 control steps per chunk.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from probeflow_eval.cli import app
+
+pytestmark = pytest.mark.sim
+POLICY, TASK, STEPS = "metaworld_wall_multimodal", "reach-wall-v3", 40
+SOLVERS = ("euler:n=3", "probeflow")
+
+
+def run_args(out, *extra, command="run", solvers=SOLVERS):
+    args = [command, *extra, "--policy", POLICY, "--tasks", TASK, "--episodes", "1", "--seeds", "0,1"]
+    args += ["--max-steps", str(STEPS), "--out", str(out)]
+    for s in solvers:
+        args += ["--solver", s]
+    return args
+
+
+def invoke(args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def records(out):
+    return [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines() if line.strip()]
+
+
+def report(tmp_path, *runs, name="report.md"):
+    out = tmp_path / name
+    res = invoke(["report", "markdown", *runs, "--out", out])
+    assert res.exit_code == 0, res.output
+    return out, out.read_text()
+
+
+def row_of(text, label, latency):
+    rows = [line for line in text.splitlines() if line.startswith(f"| `{label}` | `{latency}` |")]
+    assert len(rows) == 1, text
+    return [cell.strip() for cell in rows[0].strip("|").split("|")]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rt")
+    made = {}
+    for name, flags in {
+        "sync": (),
+        "hold": ("--latency", "fixed:ms=50", "--execution", "hold"),
+        "async": ("--latency", "fixed:ms=50", "--execution", "async"),
+    }.items():
+        made[name] = root / name
+        res = invoke(run_args(made[name], *flags))
+        assert res.exit_code == 0, res.output
+    return made
+
+
+def expected_versus(rt, sync, solver):
+    """(difference in points, only rt, only sync) from the records alone."""
+    from probeflow_eval.solvers import canonical_spec
+
+    solver = canonical_spec(solver)
+    a = {(r["task"], r["seed"], r["episode"]): r["success"] for r in records(rt) if r["solver"] == solver}
+    b = {(r["task"], r["seed"], r["episode"]): r["success"] for r in records(sync) if r["solver"] == solver}
+    only_a = sum(a[k] and not b[k] for k in a)
+    only_b = sum(b[k] and not a[k] for k in a)
+    return f"{100 * (only_a - only_b) / len(a):+.1f}", f"{only_a} / {only_b}"
+
+
+def test_a_real_time_runs_report_shows_latency_strategy_delay_and_success_per_solver(runs, tmp_path):
+    from probeflow_eval.solvers import canonical_spec
+
+    _, text = report(tmp_path, runs["hold"])
+    assert "## Real time" in text
+    for spec in SOLVERS:
+        cells = row_of(text, spec, "fixed:ms=50")
+        success = sum(r["success"] for r in records(runs["hold"]) if r["solver"] == canonical_spec(spec)) / 2
+        assert cells[2] == "`hold`" and cells[3] == "4.0", cells  # 50 ms at 12.5 ms per step: d = 4 every chunk
+        assert cells[4].startswith(f"{100 * success:.1f} ±"), cells
+        assert cells[6:] == ["-", "-", "-"], cells  # no synchronous run given: nothing to compare against
+
+
+def test_synchronous_and_real_time_runs_share_one_table_with_the_paired_test(runs, tmp_path):
+    _, text = report(tmp_path, runs["sync"], runs["hold"], runs["async"])
+    assert "The tables above are of the runs under `--latency none --execution sync`" in text
+    for spec in SOLVERS:
+        sync = row_of(text, spec, "none")
+        assert sync[2] == "`sync`" and sync[3] == "-" and sync[6:] == ["-", "-", "-"]
+        for strategy in ("hold", "async"):
+            rows = [line for line in text.splitlines() if line.startswith(f"| `{spec}` | `fixed:ms=50` | `{strategy}`")]
+            cells = [c.strip() for c in rows[0].strip("|").split("|")]
+            difference, discordant = expected_versus(runs[strategy], runs["sync"], spec)
+            assert cells[3] == "4.0" and cells[6] == difference and cells[7] == discordant, cells
+            assert 0 < float(cells[8]) <= 1
+    # the synchronous row comes first for each solver, then its real-time rows
+    lines = [line for line in text.splitlines() if line.startswith(f"| `{SOLVERS[0]}` | `")]
+    assert [line.split("|")[3].strip() for line in lines] == ["`sync`", "`hold`", "`async`"]
+
+
+def test_the_delay_plot_is_drawn_for_real_time_runs_and_not_for_synchronous_ones(runs, tmp_path):
+    pytest.importorskip("matplotlib")
+    out, text = report(tmp_path, runs["sync"], runs["hold"])
+    assert (tmp_path / "report_delay.png").read_bytes().startswith(b"\x89PNG") and "report_delay.png" in text
+    out, text = report(tmp_path, runs["sync"], name="sync.md")
+    assert not (tmp_path / "sync_delay.png").exists() and "## Real time" not in text
+
+
+@pytest.mark.parametrize(
+    "pair, refused",
+    [
+        (("sync", "sync"), True),  # the same episodes twice under one setting: still a duplicate
+        (("hold", "hold"), True),
+        (("sync", "hold"), False),  # the same episodes under two settings: the comparison
+        (("hold", "async"), False),
+    ],
+)
+def test_the_same_episode_is_a_duplicate_under_one_setting_and_a_comparison_across_two(runs, tmp_path, pair, refused):
+    res = invoke(["report", "markdown", *(runs[p] for p in pair), "--out", tmp_path / "r.md"])
+    if refused:
+        assert res.exit_code == 2 and "appears in both" in res.stderr and not (tmp_path / "r.md").exists()
+    else:
+        assert res.exit_code == 0, res.output
+        assert "## Real time" in (tmp_path / "r.md").read_text()
+
+
+def test_pooling_readers_refuse_runs_of_different_settings(runs):
+    from probeflow_eval.report.markdown import load_runs
+
+    with pytest.raises(ValueError, match="different real-time settings"):
+        load_runs([runs["sync"], runs["hold"]])

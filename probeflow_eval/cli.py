@@ -466,9 +466,9 @@ def run_command(
 
 
 def _sweep_help() -> str:
-    from probeflow_eval.run.config import SWEEPS
+    from probeflow_eval.run.config import SETTING_SWEEPS, SWEEPS
 
-    return f"what to sweep: {', '.join(SWEEPS)}"
+    return f"what to sweep: {', '.join([*SWEEPS, *SETTING_SWEEPS])}"
 
 
 def _base_help() -> str:
@@ -480,22 +480,38 @@ def _base_help() -> str:
 
 @app.command("sweep")
 @boundary
-@run_flags(exclude=("solvers", "videos", "record_chunks"))
+@run_flags(exclude=("videos", "record_chunks"))
 def sweep_command(
     settings: dict[str, Any],
     parameter: str = typer.Argument(..., help=_sweep_help()),
-    values: str = typer.Option(..., "--values", help="comma-separated values, e.g. 0.001,0.002,0.004,0.008"),
+    values: str = typer.Option(
+        ...,
+        "--values",
+        help="comma-separated values, e.g. 0.001,0.002,0.004,0.008; for latency, ms of fixed:ms=M or latency "
+        "specs (0,20,50,100 or profile:pi0_a800_openpi,profile:pi05_flashrt; none adds the synchronous run)",
+    ),
     base: str | None = typer.Option(None, "--base", help=_base_help()),
     workers: int = _WORKERS,
     backend: str = _BACKEND,
-    out: Path | None = typer.Option(None, "--out", help="run directory (default: runs/sweep_<parameter>)"),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        help="run directory (default: runs/sweep_<parameter>); for latency, one run directory per value under it",
+    ),
 ) -> None:
-    """Sweep one ProbeFlow option (the paper's Tables III/IV and Fig. 4) into a normal run directory."""
-    from probeflow_eval.run import RunConfig
-    from probeflow_eval.run.config import sweep_solvers
+    """Sweep one ProbeFlow option (the paper's Tables III/IV and Fig. 4) into a normal run directory, or the latency
+    model (`--solver`s under each value, docs/realtime.md) into one run directory per value."""
+    from probeflow_eval.core._io import refuse_link
+    from probeflow_eval.run.config import sweep_runs
 
-    run_config = RunConfig.resolve(**settings, solvers=sweep_solvers(parameter, values, base))
-    _execute(run_config, out or Path(f"runs/sweep_{parameter}"), workers, backend)
+    out = refuse_link(out or Path(f"runs/sweep_{parameter}"))
+    runs = sweep_runs(parameter, values, base, settings, out)  # every run checked before the first starts
+    for config, directory in runs:
+        _execute(config, directory, workers, backend)
+    if len(runs) > 1:
+        from probeflow_eval.core._command import command_line
+
+        typer.echo(f"report: {command_line('report markdown', [('--out', 'REPORT.md')], [d for _, d in runs])}")
 
 
 def _execute(config: Any, out: Path, workers: int, backend: str) -> None:

@@ -137,3 +137,69 @@ def test_pooling_readers_refuse_runs_of_different_settings(runs):
 
     with pytest.raises(ValueError, match="different real-time settings"):
         load_runs([runs["sync"], runs["hold"]])
+
+
+# ------------------------------------------------------------------ sweep latency
+def sweep_args(out, *extra):
+    return run_args(out, "latency", *extra, command="sweep")
+
+
+def test_sweep_latency_makes_one_normal_run_directory_per_latency(tmp_path):
+    from probeflow_eval.solvers import canonical_spec
+
+    out = tmp_path / "sweep"
+    res = invoke(sweep_args(out, "--values", "none,0,50,profile:pi0_a800_openpi", "--execution", "hold"))
+    assert res.exit_code == 0, res.output
+    dirs = {"none": "none", "fixed-ms-0": "fixed:ms=0", "fixed-ms-50": "fixed:ms=50"}
+    dirs["profile-pi0_a800_openpi"] = "profile:pi0_a800_openpi"
+    assert sorted(p.name for p in out.iterdir()) == sorted(dirs)
+    for name, latency in dirs.items():
+        config = json.loads((out / name / "manifest.json").read_text())["config"]
+        assert config.get("latency", "none") == latency and config.get("execution", "sync") == (
+            "sync" if latency == "none" else "hold"
+        )
+        recs = records(out / name)
+        assert sorted((r["seed"], r["solver"]) for r in recs) == sorted(
+            (seed, canonical_spec(s)) for seed in (0, 1) for s in SOLVERS
+        )
+    # 50 ms at 12.5 ms per step is 4 steps a chunk; pi0 on an A800 (43.03 + 2.638 ms per call) is 51 ms for
+    # euler:n=3, 5 steps; no latency model, no chunk_delay
+    assert {d for r in records(out / "fixed-ms-50") for d in r["chunk_delay"]} == {4}
+    assert [r["chunk_delay"][0] for r in records(out / "profile-pi0_a800_openpi") if r["solver"] == "euler:n=3"] == [
+        5,
+        5,
+    ]
+    assert all("chunk_delay" not in r for r in records(out / "none"))
+    same = ("task", "seed", "episode", "solver", "success", "env_steps", "chunks", "chunk_nfe")
+    assert sorted(tuple(json.dumps(r[k]) for k in same) for r in records(out / "fixed-ms-0")) == sorted(
+        tuple(json.dumps(r[k]) for k in same) for r in records(out / "none")
+    )
+    assert "report: probeflow-eval report markdown" in res.output
+    again = invoke(sweep_args(out, "--values", "none,0,50,profile:pi0_a800_openpi", "--execution", "hold"))
+    assert again.exit_code == 0 and again.output.count("nothing left to run") == 4  # each directory resumes
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (("--values", "0,50"), "--execution sync records the delays but never pays them"),
+        (("--values", "0,50", "--execution", "hold", "--latency", "fixed:ms=5"), "leave --latency out"),
+        (("--values", "0,50", "--execution", "hold", "--base", "probeflow"), "--base names the ProbeFlow spec"),
+        (("--values", "20,20.0", "--execution", "hold"), "the same latency model"),
+        (("--values", "0,-5", "--execution", "hold"), "ms must be a finite number of ms >= 0, got '-5'"),
+        (("--values", "0,nan", "--execution", "hold"), "got 'nan'"),
+        (("--values", "0,profile:nope", "--execution", "hold"), "unknown latency profile 'nope'"),
+        (("--values", "0,,50", "--execution", "hold"), "--values must be a comma-separated list"),
+        (("--values", "0,200", "--execution", "async"), "cannot cover a delay of 16 control steps"),
+    ],
+)
+def test_bad_latency_sweeps_are_refused_in_one_line_before_any_run(tmp_path, extra, message):
+    res = invoke(sweep_args(tmp_path / "sweep", *extra))
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and message in lines[0], res.stderr
+    assert not (tmp_path / "sweep").exists()  # not even the first value's run
+
+
+def test_an_option_sweep_sets_its_own_solvers(tmp_path):
+    res = invoke(run_args(tmp_path / "s", "epsilon", "--values", "0.01", command="sweep"))
+    assert res.exit_code == 2 and "leave --solver out" in res.stderr and not (tmp_path / "s").exists()

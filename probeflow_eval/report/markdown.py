@@ -506,6 +506,7 @@ def _delay_plot(plt: Any, rows: list[RealtimeRow]) -> Any:
     ax.legend(fontsize=7, loc="best")
     ax.set_xlabel("mean delay per chunk (control steps; 0: the synchronous loop)")
     ax.set_ylabel("success % (mean over seeds)")
+    ax.set_ylim(-3, 103)
     ax.set_title("Success vs inference delay, per solver and execution strategy")
     ax.grid(alpha=0.3)
     return fig

@@ -364,7 +364,7 @@ def sweep_solvers(parameter: str, values: str, base: str | None = None) -> tuple
 
     base = SWEEP_BASE if base is None else base.strip()
     if parameter not in SWEEPS:
-        raise ValueError(f"unknown sweep {parameter!r}; expected one of: {', '.join(SWEEPS)}")
+        raise ValueError(f"unknown sweep {parameter!r}; expected one of: {', '.join([*SWEEPS, *SETTING_SWEEPS])}")
     name, options = parse_spec(base)
     if name != "probeflow":
         raise ValueError(f"--base must be a probeflow spec, got {base!r}")
@@ -378,6 +378,80 @@ def sweep_solvers(parameter: str, values: str, base: str | None = None) -> tuple
         raise ValueError(f"--values must be comma-separated numbers, got {values!r}") from None
     sep = "," if ":" in base else ":"
     return tuple(SolverChoice(f"{base}{sep}{key}={v}", make_solver(base, **{key: v})) for v in items)
+
+
+#: sweep parameter -> the run setting (RunConfig field) it sets: one run directory per value under ``--out``
+SETTING_SWEEPS = {"latency": "latency"}
+
+
+def sweep_runs(
+    parameter: str, values: str, base: str | None, settings: dict[str, Any], out: Path
+) -> list[tuple[RunConfig, Path]]:
+    """``probeflow-eval sweep``: the runs it makes, every one resolved and checked before any runs.
+
+    A ProbeFlow option sweep is one run whose solvers are the values (:func:`sweep_solvers`); a run setting sweep
+    (:data:`SETTING_SWEEPS`: ``latency``) runs the given solvers once per value, each into its own run directory
+    ``<out>/<value>``: the setting is the run's, stored in its manifest, and records are keyed by episode and
+    solver alone, so one directory per value keeps every directory a normal run (resumable, reportable alone)."""
+    if parameter in SETTING_SWEEPS:
+        return _setting_runs(parameter, values, base, settings, Path(out))
+    if parameter in SWEEPS and settings.get("solvers") is not None:
+        raise ValueError(f"sweep {parameter} sets the solvers (one per value); leave --solver out")
+    given = {**settings, "solvers": sweep_solvers(parameter, values, base)}
+    return [(RunConfig.resolve(**given), Path(out))]
+
+
+def _setting_runs(
+    parameter: str, values: str, base: str | None, settings: dict[str, Any], out: Path
+) -> list[tuple[RunConfig, Path]]:
+    field = SETTING_SWEEPS[parameter]
+    if base is not None:
+        raise ValueError(f"--base names the ProbeFlow spec of an option sweep; sweep {parameter} runs --solver's")
+    flag = {f.name: f.metadata["flag"] for f in dataclasses.fields(RunConfig)}[field]
+    if settings.get(field) is not None:
+        raise ValueError(f"sweep {parameter} sets {flag} (one run per value); leave {flag} out")
+    runs, seen = [], {}
+    for value in latency_values(values):
+        given = {**settings, field: value}
+        if value == "none":
+            given["execution"] = None  # the synchronous row the real-time ones are compared with
+        config = RunConfig.resolve(**given)
+        if config.latency != "none" and config.execution == "sync":
+            raise ValueError(
+                "sweep latency under --execution sync records the delays but never pays them; "
+                "give --execution hold, async or rtc"
+            )
+        name = sweep_dir_name(config.latency)
+        if name in seen:
+            raise ValueError(f"--values gives {seen[name]} and {value}, the same latency model ({config.latency})")
+        seen[name] = value
+        runs.append((config, out / name))
+    return runs
+
+
+def latency_values(values: str) -> list[str]:
+    """``--values`` of ``sweep latency``: numbers are ``fixed:ms=M``, anything else a latency spec as given
+    (``profile:NAME``, ``linear:...``; ``none`` adds the synchronous run)."""
+    items = [v.strip() for v in str(values).split(",")]
+    if not str(values).strip() or not all(items):
+        raise ValueError(f"--values must be a comma-separated list of ms or latency specs, got {values!r}")
+    return [f"fixed:ms={v}" if _is_number_text(v) else v for v in items]
+
+
+def _is_number_text(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def sweep_dir_name(latency: str) -> str:
+    """The run directory of one latency under a sweep's ``--out``: its canonical spec in plain characters
+    (``fixed:ms=50`` -> ``fixed-ms-50``)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.]+", "-", latency).strip("-")
 
 
 def _task_selection(suite: str, tasks: Sequence[str]) -> str:

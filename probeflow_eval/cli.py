@@ -668,7 +668,7 @@ def _recommend_default(name: str) -> str:
 
 @app.command("recommend")
 @boundary
-@run_flags(only=("policy", "suite", "tasks", "episodes", "max_steps", "protocol"))
+@run_flags(only=("policy", "suite", "tasks", "episodes", "max_steps", "protocol", "latency", "execution", "control_hz"))
 def recommend_command(
     settings: dict[str, Any],
     match: str | None = typer.Option(

@@ -36,6 +36,11 @@ class RecommendConfig:
     protocol: str
     max_candidates: int = MAX_CANDIDATES
     quick: bool = False
+    #: the real-time loop of every closed-loop confirmation (``--latency``/``--execution``/``--control-hz``, their
+    #: RunConfig defaults: the synchronous loop); absent from requests made before them, which then resume as sync
+    latency: str = "none"
+    execution: str = "sync"
+    control_hz: float | None = None
 
     @classmethod
     def resolve(
@@ -55,6 +60,9 @@ class RecommendConfig:
         protocol: str | None = None,
         max_candidates: int | None = None,
         quick: bool = False,
+        latency: str | None = None,
+        execution: str | None = None,
+        control_hz: float | None = None,
     ) -> RecommendConfig:
         """Raw values -> a checked config; ValueError with one line saying what was expected."""
         from probeflow_eval.policies import describe_policy
@@ -71,6 +79,9 @@ class RecommendConfig:
             seeds="0",
             max_steps=max_steps,
             protocol=protocol,
+            latency=latency,
+            execution=execution,
+            control_hz=control_hz,
         )
         if quick and tasks is None:
             base = dataclasses.replace(base, tasks=base.tasks[: QUICK["tasks"]])
@@ -101,10 +112,16 @@ class RecommendConfig:
             base.protocol,
             limit,
             quick,
+            base.latency,
+            base.execution,
+            base.control_hz,
         )
 
     def run_config(self, solvers: Sequence[str], seeds: Sequence[int], **overrides: Any) -> Any:
-        """The RunConfig of one closed-loop stage."""
+        """The RunConfig of one closed-loop stage: under the request's real-time loop, so the reference, E* and
+        every candidate are measured under the same delay. A stage that records chunks for the offline screen
+        (``record_chunks``) runs synchronously: the screen replays those chunks offline, where nothing is delayed,
+        and under ``rtc`` a recorded chunk would carry guidance the replay does not apply."""
         from probeflow_eval.run import RunConfig
 
         settings = dict(
@@ -117,8 +134,21 @@ class RecommendConfig:
             max_steps=self.max_steps,
             protocol=self.protocol,
         )
+        if not overrides.get("record_chunks"):
+            settings.update(latency=self.latency, execution=self.execution, control_hz=self.control_hz)
         settings.update(overrides)
         return RunConfig.resolve(**settings)
+
+    @property
+    def realtime(self) -> bool:
+        return self.latency != "none"
+
+    def realtime_text(self) -> str:
+        """The confirmation's real-time loop in words (empty for the synchronous loop)."""
+        if not self.realtime:
+            return ""
+        rate = f" at --control-hz {self.control_hz:g}" if self.control_hz is not None else ""
+        return f"--latency {self.latency} --execution {self.execution}{rate}"
 
     def to_json(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
@@ -128,6 +158,9 @@ class RecommendConfig:
             confirm_seeds=list(self.confirm_seeds),
             objective=dataclasses.asdict(self.objective),
         )
+        for name, default in (("latency", "none"), ("execution", "sync"), ("control_hz", None)):
+            if data[name] == default:
+                del data[name]  # absent means synchronous, so requests made before real-time runs still resume
         return data
 
     def flags(self) -> list[tuple[str, Any]]:
@@ -150,6 +183,9 @@ class RecommendConfig:
             ("--protocol", self.protocol),
             ("--max-candidates", self.max_candidates),
             ("--quick", self.quick),
+            ("--latency", self.latency if self.realtime else None),
+            ("--execution", self.execution if self.execution != "sync" else None),
+            ("--control-hz", self.control_hz),
         ]
 
     def command(self, out: Any, workers: int = 1) -> str:
@@ -160,6 +196,7 @@ class RecommendConfig:
 
     def label(self) -> str:
         what = f"{len(self.tasks)} task(s) x {self.episodes} episode(s) x {len(self.confirm_seeds)} seed(s)"
+        what += f", real time: {self.realtime_text()}" if self.realtime else ""
         return f"QUICK smoke answer ({what}), not evidence" if self.quick else what
 
 

@@ -114,6 +114,8 @@ _CONFIG = Closed(
         "tasks": [str],
         "objective": _OBJECTIVE,
         "quick": bool,
+        **{k: str for k in ("latency?", "execution?")},
+        "control_hz?": float,
     }
 )
 

@@ -87,7 +87,8 @@ class Recommendation:
         make_dir(self.out)
         if stored is not None:
             if stored["config"] != request["config"]:
-                changed = sorted(k for k in request["config"] if stored["config"].get(k) != request["config"][k])
+                keys = request["config"].keys() | stored["config"].keys()  # a setting absent from one: its default
+                changed = sorted(k for k in keys if stored["config"].get(k) != request["config"].get(k))
                 raise ValueError(
                     f"{self.out} holds a recommendation with other settings ({', '.join(changed)} differ); "
                     f"resume it with its own command ({REQUEST}), or use another --out"

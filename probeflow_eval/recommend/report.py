@@ -140,6 +140,7 @@ def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
         f"seeds {request['calibration_seeds']} (chunks for the offline screen), confirmation seeds "
         f"{request['confirm_seeds']} (the closed loop; never the calibration seeds).",
         "",
+        *_realtime_lines(config),
         f"Made with `{config.command(out)}`" + (f"; this file with `{command}`." if command else "."),
         "",
         *_stage_lines(out),
@@ -167,6 +168,18 @@ def markdown(out: Path, plot: Path | None, command: str | None = None) -> str:
         last_line(d, markdown=True),
     ]
     return "\n".join(lines) + "\n"
+
+
+def _realtime_lines(config: Any) -> list[str]:
+    """What the real-time loop changes (nothing is said for a synchronous request)."""
+    if not config.realtime:
+        return []
+    return [
+        f"Real time: every closed-loop confirmation (the reference, the search for E* and every candidate) ran "
+        f"under `{config.realtime_text()}`, so each is measured under the same delay (docs/realtime.md); the "
+        "decision rule is the synchronous one. The chunks the offline screen replays were recorded synchronously.",
+        "",
+    ]
 
 
 def last_line(d: Decision, *, markdown: bool = False) -> str:

@@ -20,8 +20,8 @@ POLICY, TASK, STEPS = "metaworld_wall_multimodal", "reach-wall-v3", 40
 SOLVERS = ("euler:n=3", "probeflow")
 
 
-def run_args(out, *extra, command="run", solvers=SOLVERS):
-    args = [command, *extra, "--policy", POLICY, "--tasks", TASK, "--episodes", "1", "--seeds", "0,1"]
+def run_args(out, *extra, command="run", solvers=SOLVERS, seeds="0,1"):
+    args = [command, *extra, "--policy", POLICY, "--tasks", TASK, "--episodes", "1", "--seeds", seeds]
     args += ["--max-steps", str(STEPS), "--out", str(out)]
     for s in solvers:
         args += ["--solver", s]
@@ -57,9 +57,10 @@ def runs(tmp_path_factory):
         "sync": (),
         "hold": ("--latency", "fixed:ms=50", "--execution", "hold"),
         "async": ("--latency", "fixed:ms=50", "--execution", "async"),
+        "other_seeds": ("--latency", "fixed:ms=50", "--execution", "hold", "--control-hz", "40"),
     }.items():
         made[name] = root / name
-        res = invoke(run_args(made[name], *flags))
+        res = invoke(run_args(made[name], *flags, seeds="2" if name == "other_seeds" else "0,1"))
         assert res.exit_code == 0, res.output
     return made
 
@@ -86,7 +87,7 @@ def test_a_real_time_runs_report_shows_latency_strategy_delay_and_success_per_so
         success = sum(r["success"] for r in records(runs["hold"]) if r["solver"] == canonical_spec(spec)) / 2
         assert cells[2] == "`hold`" and cells[3] == "4.0", cells  # 50 ms at 12.5 ms per step: d = 4 every chunk
         assert cells[4].startswith(f"{100 * success:.1f} ±"), cells
-        assert cells[6:] == ["-", "-", "-"], cells  # no synchronous run given: nothing to compare against
+        assert cells[6:] == ["-", "-", "-", "-"], cells  # no synchronous run given: nothing to compare against
 
 
 def test_synchronous_and_real_time_runs_share_one_table_with_the_paired_test(runs, tmp_path):
@@ -94,16 +95,23 @@ def test_synchronous_and_real_time_runs_share_one_table_with_the_paired_test(run
     assert "The tables above are of the runs under `--latency none --execution sync`" in text
     for spec in SOLVERS:
         sync = row_of(text, spec, "none")
-        assert sync[2] == "`sync`" and sync[3] == "-" and sync[6:] == ["-", "-", "-"]
+        assert sync[2] == "`sync`" and sync[3] == "-" and sync[6:] == ["-", "-", "-", "-"]
         for strategy in ("hold", "async"):
             rows = [line for line in text.splitlines() if line.startswith(f"| `{spec}` | `fixed:ms=50` | `{strategy}`")]
             cells = [c.strip() for c in rows[0].strip("|").split("|")]
             difference, discordant = expected_versus(runs[strategy], runs["sync"], spec)
-            assert cells[3] == "4.0" and cells[6] == difference and cells[7] == discordant, cells
-            assert 0 < float(cells[8]) <= 1
+            assert cells[3] == "4.0" and cells[6] == "2" and cells[7] == difference and cells[8] == discordant, cells
+            assert 0 < float(cells[9]) <= 1
     # the synchronous row comes first for each solver, then its real-time rows
     lines = [line for line in text.splitlines() if line.startswith(f"| `{SOLVERS[0]}` | `")]
     assert [line.split("|")[3].strip() for line in lines] == ["`sync`", "`hold`", "`async`"]
+
+
+def test_a_real_time_run_on_other_seeds_is_shown_with_no_paired_test(runs, tmp_path):
+    _, text = report(tmp_path, runs["sync"], runs["other_seeds"])
+    for spec in SOLVERS:
+        cells = row_of(text, spec, "fixed:ms=50 @ 40 Hz")  # --control-hz is part of the setting, and said
+        assert cells[3] == "2.0" and cells[6:] == ["0", "-", "-", "-"], cells  # 50 ms at 25 ms per step; no pairs
 
 
 def test_the_delay_plot_is_drawn_for_real_time_runs_and_not_for_synchronous_ones(runs, tmp_path):
@@ -203,3 +211,21 @@ def test_bad_latency_sweeps_are_refused_in_one_line_before_any_run(tmp_path, ext
 def test_an_option_sweep_sets_its_own_solvers(tmp_path):
     res = invoke(run_args(tmp_path / "s", "epsilon", "--values", "0.01", command="sweep"))
     assert res.exit_code == 2 and "leave --solver out" in res.stderr and not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("where", ["out", "a value's directory"])
+def test_a_latency_sweep_never_writes_through_a_link(tmp_path, where):
+    target = tmp_path / "target"
+    target.mkdir()
+    (target / "keep.txt").write_text("precious\n")
+    out = tmp_path / "sweep"
+    if where == "out":
+        out.symlink_to(target)
+        link = out
+    else:
+        out.mkdir()
+        link = out / "fixed-ms-50"
+        link.symlink_to(target)
+    res = invoke(sweep_args(out, "--values", "50", "--execution", "hold"))
+    assert res.exit_code == 2 and "symbolic link" in res.stderr and str(link) in res.stderr, res.output
+    assert sorted(p.name for p in target.iterdir()) == ["keep.txt"]

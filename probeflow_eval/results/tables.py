@@ -221,16 +221,16 @@ def realtime_table(rows: list[RealtimeRow]) -> str:
     difference in points, the episodes only one solved, and McNemar's exact p."""
     lines = [
         "| Method | Latency | Execution | Delay (control steps per chunk) | Success % (mean ± std over seeds) "
-        "| 95% CI | Δ vs sync (points) | Only this / only sync | McNemar p |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "| 95% CI | Paired episodes | Δ vs sync (points) | Only this / only sync | McNemar p |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in rows:
         s, test = row.summary, row.versus_sync
         lo, hi = s.success_ci95
         versus = (
-            f"{100 * test.difference:+.1f} | {test.a_only} / {test.b_only} | {test.p_value:.2g}"
-            if test is not None
-            else "- | - | -"
+            f"{test.episodes} | {100 * test.difference:+.1f} | {test.a_only} / {test.b_only} | {test.p_value:.2g}"
+            if test is not None and test.episodes
+            else f"{test.episodes if test is not None else '-'} | - | - | -"
         )
         lines.append(
             f"| `{s.label}` | `{row.setting.describe()}` | `{row.setting.execution}` | {_or_dash(row.delay)} "

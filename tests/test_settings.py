@@ -20,14 +20,15 @@ def _options(command: str) -> dict[str, object]:
     return {p.name: p for p in click_command.params}
 
 
-RECOMMENDED = ("policy", "suite", "tasks", "episodes", "max_steps", "protocol")  # what recommend takes of a run
+#: what recommend takes of a run
+RECOMMENDED = ("policy", "suite", "tasks", "episodes", "max_steps", "protocol", "latency", "execution", "control_hz")
 
 
 @pytest.mark.parametrize(
     ("command", "excluded"),
     [
         ("run", ()),
-        ("sweep", ("solvers", "videos", "record_chunks")),
+        ("sweep", ("videos", "record_chunks")),
         ("recommend", tuple(f for f in FIELDS if f not in RECOMMENDED)),
     ],
 )

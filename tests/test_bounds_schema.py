@@ -281,8 +281,9 @@ def test_a_replay_setting_out_of_bounds_is_refused_with_its_bound(base_run, tmp_
 
 
 def test_the_bounds_are_the_run_layers_constants():
+    from probeflow_eval.core._checks import check_int, check_number
     from probeflow_eval.demos.collect import SCENES_PER_SEED
-    from probeflow_eval.run.config import MAX_EPISODES, MAX_SEED, check_int, check_number
+    from probeflow_eval.run.config import MAX_EPISODES, MAX_SEED
 
     assert SCENES_PER_SEED - MAX_EPISODES == 9000 and MAX_SEED == 99
     with pytest.raises(ValueError, match=r"x must be an int in 1\.\.3, got True"):

@@ -1,90 +1,32 @@
-"""The ``probeflow-eval`` command line: one module per command group, registered here in help panels.
+"""The ``probeflow-eval`` command line: one module per command group (``run``, ``recommend``, ``offline``,
+``demos``, ``report``, ``registries``), registered in help panels by ``_app``; ``_common`` holds the exit codes, the
+one error boundary and the flags derived from declared settings.
 
-Each command is flags -> its config -> one library call, under the one error boundary (``_common.boundary``);
-its run settings come from their ``RunConfig`` fields (``_common.run_flags``).
+Each command is flags -> its config -> one library call. The names below load on first use, so importing this
+package costs nothing: ``python -m probeflow_eval.cli`` imports it before its ``__main__`` can set the quiet
+Ctrl-C of the entry point, and the app's imports (typer, torch) must come after that.
 """
 
 from __future__ import annotations
 
-import typer
+import importlib
+from typing import Any
 
-from probeflow_eval.cli import demos, offline, recommend, registries, report, run
-from probeflow_eval.cli._common import (
-    EXIT_CLOSED_PIPE,
-    EXIT_FAULT,
-    EXIT_INTERRUPTED,
-    EXIT_OK,
-    EXIT_REFUSED,
-    EXIT_UNDECIDED,
-    boundary,
-    run_flags,
-)
-
-app = typer.Typer(
-    name="probeflow-eval",
-    help="Pick the flow solver for your policy: success rate and latency, measured.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    epilog="Start with `probeflow-eval run` (the bundled default) or `probeflow-eval recommend --policy DIR`; "
-    "docs/ holds the reference.",
-)
-
-#: help panel -> (command name, function, an example for its help's epilog), in the order --help lists them
-COMMANDS = {
-    "Evaluate": [
-        ("run", run.run_command, "probeflow-eval run --solver euler:n=50 --solver probeflow --seeds 0,1 --out runs/x"),
-        ("sweep", run.sweep_command, "probeflow-eval sweep epsilon --values 0.002,0.004,0.008 --out runs/eps"),
-        ("recommend", recommend.recommend_command, "probeflow-eval recommend --policy DIR --workers 2 --out runs/rec"),
-    ],
-    "Offline replay": [
-        ("fidelity", offline.fidelity_command, "probeflow-eval fidelity runs/rec --solver euler:n=5 --out fid.md"),
-        ("calibrate", offline.calibrate_command, "probeflow-eval calibrate runs/x --family probeflow --tolerance 0.04"),
-    ],
-    "Demonstrations and policies": [
-        ("collect", demos.collect_command, "probeflow-eval collect --tasks reach-v3 --episodes 50 --out data/demos"),
-        ("train", demos.train_command, "probeflow-eval train --data data/demos --out checkpoints/mine"),
-        ("export", demos.export_command, "probeflow-eval export --policy checkpoints/mine --out mine16"),
-    ],
-    "What is registered": [
-        ("solvers", registries.solvers_command, "probeflow-eval solvers"),
-        ("protocols", registries.protocols_command, "probeflow-eval protocols"),
-        ("latency-profiles", registries.latency_profiles_command, "probeflow-eval latency-profiles"),
-    ],
+#: name -> the module of this package that defines it
+_LAZY = {
+    "app": "_app",
+    "main": "_app",
+    **dict.fromkeys(("boundary", "config_flags", "run_flags"), "_common"),
+    **dict.fromkeys(
+        ("EXIT_OK", "EXIT_FAULT", "EXIT_REFUSED", "EXIT_UNDECIDED", "EXIT_CLOSED_PIPE", "EXIT_INTERRUPTED"), "_common"
+    ),
 }
 
 
-@app.callback()
-def _root() -> None:
-    """Pick the flow solver for your policy: success rate and latency, measured."""
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-for panel, commands in COMMANDS.items():
-    for name, function, example in commands:
-        app.command(name, rich_help_panel=panel, epilog=f"Example: {example}")(function)
-
-report_app = typer.Typer(help="Reports rebuilt from stored run directories.", no_args_is_help=True)
-report_app.command("markdown", epilog="Example: probeflow-eval report markdown runs/x --out reports/x.md")(
-    report.report_markdown_command
-)
-report_app.command("experts", epilog="Example: probeflow-eval report experts data/demos")(report.report_experts_command)
-app.add_typer(report_app, name="report", rich_help_panel="Reports")
-
-
-def main() -> None:
-    """The app alone (``probeflow_eval.__main__.main`` is the entry point; this serves scripts installed before)."""
-    app()
-
-
-__all__ = [
-    "EXIT_CLOSED_PIPE",
-    "EXIT_FAULT",
-    "EXIT_INTERRUPTED",
-    "EXIT_OK",
-    "EXIT_REFUSED",
-    "EXIT_UNDECIDED",
-    "app",
-    "boundary",
-    "main",
-    "run_flags",
-]
+__all__ = sorted(_LAZY)

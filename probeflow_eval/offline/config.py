@@ -12,10 +12,10 @@ import inspect
 from pathlib import Path
 from typing import Any
 
+from probeflow_eval.core._checks import check_number
 from probeflow_eval.core._command import command_line
 from probeflow_eval.offline.calibrate import calibrate
 from probeflow_eval.offline.fidelity import DEFAULT_REFERENCE, DEFAULT_TOLERANCE
-from probeflow_eval.run.config import check_number
 from probeflow_eval.solvers._base import MAX_STEPS
 
 

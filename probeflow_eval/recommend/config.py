@@ -207,7 +207,7 @@ def _objective(
 
     ``--match REF`` names the reference; with a budget, ``--reference`` may (default: the policy's own solver,
     else euler:n=50)."""
-    from probeflow_eval.run.config import check_number
+    from probeflow_eval.core._checks import check_number
     from probeflow_eval.solvers._base import MAX_STEPS
 
     max_ms = 60_000.0  # a minute per chunk: past any controller's deadline

@@ -10,12 +10,11 @@ re-parse anything.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval.core._checks import is_int
+from probeflow_eval.core._checks import check_int, is_int
 from probeflow_eval.core._command import command_line, with_default
 from probeflow_eval.core._settings import declared, parse_given, setting
 from probeflow_eval.solvers import Solver, canonical_spec, make_solver
@@ -30,29 +29,6 @@ MAX_EPISODES, MAX_SEED, MAX_BATCH = (
 #: The longest episode a command may ask for (env steps; the protocols' budgets are at most 520), and the most
 #: worker processes one command may start.
 MAX_EPISODE_STEPS, MAX_WORKERS = 10_000, 256
-
-
-def check_int(value: Any, what: str, low: int, high: int) -> int:
-    """``value`` as an int in ``low..high``; a ValueError that states the bound otherwise (True is no count)."""
-    if not is_int(value) or not low <= value <= high:
-        raise ValueError(f"{what} must be an int in {low}..{high}, got {value!r}")
-    return int(value)
-
-
-def check_number(
-    value: Any, what: str, low: float, high: float | None = None, unit: str = "", *, open_low: bool = False
-) -> float:
-    """``value`` as a finite float in ``[low, high]`` (``(low, ...`` with ``open_low``; None: no upper bound); a
-    ValueError that states the bound otherwise, inf and nan included."""
-    try:
-        number = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else math.nan
-    except OverflowError:  # an int too large for a float
-        number = math.inf
-    above = low < number if open_low else low <= number
-    if not (math.isfinite(number) and above and (high is None or number <= high)):
-        bound = f"{'>' if open_low else '>='} {low:g}" + ("" if high is None else f" and <= {high:g}")
-        raise ValueError(f"{what} must be {bound}{f' {unit}' if unit else ''} (a finite number), got {value!r}")
-    return number
 
 
 def _parse_tasks(raw: str | Sequence[str], suite: Any) -> tuple[str, ...]:

@@ -32,7 +32,7 @@ def realtime_of(c: Any) -> RealTime | None:
 
 def check_realtime(c: Any) -> None:
     """Canonicalise the specs on the frozen config and refuse what a real-time run cannot do (one line each)."""
-    from probeflow_eval.run.config import check_number
+    from probeflow_eval.core._checks import check_number
 
     latency, execution = make_latency(c.latency), make_execution(c.execution)
     object.__setattr__(c, "latency", latency.spec)

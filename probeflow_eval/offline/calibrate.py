@@ -10,8 +10,8 @@ The statistic is the mean chunk error or its 95th percentile (``--statistic p95`
 chunks are). The pick is then measured on the held-out seeds next to fixed Euler picked by the same rule.
 Families: ``euler`` (n), ``probeflow`` (epsilon, on a ``--base`` spec), ``probe_table`` (a monotone S -> N
 table fitted per S band: each band's N is the fewest Euler steps that bring 95 % of its chunks within a
-tolerance, for a grid of tolerances), ``ab2``, ``heun``, ``midpoint``, ``rk4``, ``dpmpp2m``, ``unipc`` (n) and
-``dense_jump`` (n and t_jump).
+tolerance, for a grid of tolerances), ``ab2``, ``heun``, ``midpoint``, ``rk4``, ``dpmpp2m``, ``unipc`` (n),
+``dense_jump`` (n and t_jump) and ``grid`` (a calibrated K-step time grid per K, ``schedule:times=...``).
 """
 
 from __future__ import annotations
@@ -115,6 +115,51 @@ FAMILIES.register("rk4")(_steps_of("rk4", range(1, 6)))  # 4 NFE per step
 # the multistep solvers of diffusion models, on the flow: n NFE (on a flow they equal Euler-n for n <= 3 / n = 2)
 FAMILIES.register("dpmpp2m")(_steps_of("dpmpp2m", range(2, 21)))
 FAMILIES.register("unipc")(_steps_of("unipc", range(2, 21)))
+
+
+#: the step counts the calibrated grids are searched for (``grid`` family: one optimised schedule per K)
+GRID_STEPS = range(2, 11)
+
+
+@FAMILIES.register("grid")
+def _grid(data: SeedChunks, base: str) -> list[str]:
+    """One calibrated time grid per step count K (``schedule:times=...``), each the lowest mean error found on the fit
+    chunks (:func:`optimise_grid`)."""
+    return [optimise_grid(data, k) for k in GRID_STEPS]
+
+
+def schedule_spec(times: Sequence[float]) -> str:
+    return "schedule:times=" + "/".join(f"{t:.4g}" for t in times)
+
+
+def optimise_grid(data: SeedChunks, k: int, *, passes: int = 2, shrink: tuple[float, ...] = (0.5, 0.25, 0.1)) -> str:
+    """The K-step Euler grid (``schedule:times=0/.../1``) with the lowest mean chunk error on ``data``, by a
+    gradient-free pattern search started from the uniform grid.
+
+    Each interior time in turn is moved towards either neighbour by a fraction of its gap (the fractions in
+    ``shrink``, coarse to fine, ``passes`` sweeps each) and a move is kept only if it lowers the mean error of the
+    whole replay. So the search optimises the true objective (a K-step solve's error against the reference, not a
+    sum of per-step local errors as BOSS's dynamic program does, which is only a proxy for it once errors carry
+    from step to step), keeps the grid strictly increasing, and can never end above the uniform grid it started
+    from: uniform is a feasible point. Its cost is about ``2 (K - 1) x len(shrink) x passes`` replays of K NFE.
+    """
+    times = [i / k for i in range(k + 1)]
+    best = data.measure(schedule_spec(times)).error_mean
+    for fraction in shrink:
+        for _ in range(passes):
+            moved = False
+            for i in range(1, k):
+                for neighbour in (i - 1, i + 1):
+                    trial = list(times)
+                    trial[i] = round(times[i] + fraction * (times[neighbour] - times[i]), 4)
+                    if not times[i - 1] < trial[i] < times[i + 1] or trial[i] == times[i]:
+                        continue
+                    error = data.measure(schedule_spec(trial)).error_mean
+                    if error < best:
+                        times, best, moved = trial, error, True
+            if not moved:
+                break
+    return schedule_spec(times)
 
 
 @FAMILIES.register("dense_jump")

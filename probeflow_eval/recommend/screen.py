@@ -37,9 +37,10 @@ SCREENED = (
     ("rk4", ""),
     ("dpmpp2m", ""),
     ("unipc", ""),
+    ("grid", ""),
 )
 #: Not screened: ``rk45`` (its step control spends 80-110 NFE per chunk on the bundled policies, never a cheap
-#: answer) and ``schedule`` (a free time grid: no one setting to tune; ``dense_jump`` is its tuned form).
+#: answer) and ``schedule`` (a free time grid: ``grid`` calibrates it per step count, ``dense_jump`` is a tuned form).
 
 
 def family_label(family: str, base: str) -> str:

@@ -90,7 +90,9 @@ def collect_command(
 @boundary
 def export_command(
     policy: str = typer.Option(..., "--policy", help="checkpoint directory or bundled name"),
-    out: Path = typer.Option(..., "--out", help="directory to write (e.g. policies/<name> to bundle it)"),
+    out: Path = typer.Option(
+        ..., "--out", help="directory to write (e.g. probeflow_eval/policies/bundled/<name> to bundle it)"
+    ),
     dtype: str = typer.Option("float16", "--dtype", help="storage dtype of the weights: float32, float16, bfloat16"),
     overwrite: bool = typer.Option(
         False, "--overwrite", help="replace a checkpoint already at --out (never the source)"

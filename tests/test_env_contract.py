@@ -234,7 +234,7 @@ def test_malformed_actions_and_reset_options_are_errors(built, suite):
     env = env_of(built, suite).env
     (n,) = env.action_space.shape
     nan = np.zeros(n)
-    nan[2] = np.nan
+    nan[n - 1] = np.nan
     env.reset(seed=0)
     for action in (np.zeros(n - 1), np.zeros((1, n)), nan):
         with pytest.raises(ValueError, match="action"):

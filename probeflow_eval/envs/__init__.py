@@ -95,6 +95,14 @@ def _robosuite_tasks() -> Suite:
     return RobosuiteSuite()
 
 
+@register_suite("slots")
+def _slots() -> Suite:
+    import_optional("gymnasium", extra="metaworld")  # numpy only: no simulator
+    from probeflow_eval.envs.slots import SlotsSuite
+
+    return SlotsSuite()
+
+
 def list_suites() -> list[str]:
     return SUITES.names()
 

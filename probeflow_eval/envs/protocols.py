@@ -121,7 +121,9 @@ class Protocol:
 
 
 def _family(suite: str) -> str:
-    return "metaworld" if suite.startswith("metaworld") else "robosuite"
+    if suite.startswith("metaworld"):
+        return "metaworld"
+    return "robosuite" if suite.startswith(("libero", "robosuite")) else suite
 
 
 # ------------------------------------------------------------------ instructions
@@ -200,8 +202,8 @@ register_protocol(
         name="project",
         summary="this project's settings, as in every committed report",
         source="probeflow_eval/envs/libero.py MAX_EPISODE_STEPS (OpenVLA's budgets), envs/metaworld.py",
-        suites=("metaworld_mt50", *_LIBERO, "robosuite_tasks"),
-        budgets={**_LIBERO_BUDGETS, "metaworld_mt50": 500},
+        suites=("metaworld_mt50", *_LIBERO, "robosuite_tasks", "slots"),
+        budgets={**_LIBERO_BUDGETS, "metaworld_mt50": 500, "slots": 80},
     )
 )
 

@@ -10,6 +10,10 @@ is a bad action. The multimodal styles are built so that it is:
 - ``bowl_rim`` (LIBERO's, ``libero_spatial``): hover over the black bowl's centre, then grip its rim on its +y
   or its -y side. Both grasps succeed; the two modes share their path up to the hover and branch there, where
   their average is a grasp at the bowl's centre and the fingers close on nothing but air.
+- ``slot_choice`` (the positive control's, suite ``slots``): branch from a straight lane to the left or the
+  right of two narrow slots just before the wall; the average hits the wall between them. Unlike the others,
+  the modes are close in the policy's normalised action space, so the flow commits late and a few Euler steps
+  decode a blend: the setting where an adaptive step count should pay.
 - ``via_point``: detour through a via-point left or right of the direct path, then the scripted expert. In
   free space the average path still works, so this one separates solvers only weakly (kept as a milder
   multimodal setting).
@@ -72,6 +76,13 @@ def _metaworld_expert(env: gymnasium.Env, **settings: Any) -> BaseExpert:
     if settings:
         raise ValueError(f"MetaWorld's scripted experts take no settings, got {', '.join(settings)}")
     return expert_policy(env.unwrapped.task)
+
+
+@BASE_EXPERTS.register("slots")
+def _slots_expert(env: gymnasium.Env, **settings: Any) -> BaseExpert:
+    from probeflow_eval.demos.experts.slots import SlotExpert
+
+    return SlotExpert(**settings)
 
 
 def _libero_expert(env: gymnasium.Env, **settings: Any) -> BaseExpert:
@@ -269,6 +280,29 @@ class BowlRimExpert:
 
     def get_action(self, state: np.ndarray) -> np.ndarray:
         return np.asarray(self.base.get_action(state), dtype=np.float32)
+
+
+@EXPERT_STYLES.register("slot_choice")
+class SlotChoiceExpert:
+    """The ``slots`` suite's expert through the left (mode 0) or the right (mode 1) slot.
+
+    Both branch from the same lane at the same height, four steps before the wall; their average goes straight
+    up into the wall between the slots (the tests replay it).
+    """
+
+    n_modes = 2
+
+    def __init__(self, env: gymnasium.Env) -> None:
+        if env.unwrapped.suite != "slots":
+            raise ValueError(f"expert style 'slot_choice' is the 'slots' suite's, not {env.unwrapped.suite!r}'s")
+        self.bases = [base_expert(env, slot=slot) for slot in range(self.n_modes)]
+        self.mode = 0
+
+    def reset(self, state: np.ndarray, episode: int) -> None:
+        self.mode = episode % self.n_modes
+
+    def get_action(self, state: np.ndarray) -> np.ndarray:
+        return self.bases[self.mode].get_action(state)
 
 
 def make_expert(style: str, env: gymnasium.Env, **settings: Any) -> Expert:

@@ -269,3 +269,24 @@ def test_chunk_files_keep_text_entries_per_chunk(tmp_path):
     assert chunks.obs["state"][:, 0].tolist() == [0.0, 1.0, 2.0]
     assert chunks.obs["task"] == [["put it there 0"], ["put it there 1"], ["put it there 2"]]
     assert chunks.subset([2, 0]).obs["task"] == [["put it there 2"], ["put it there 0"]]
+
+
+def test_the_oracle_states_how_heterogeneous_the_chunks_are():
+    from probeflow_eval.offline.fidelity import _heterogeneity, oracle
+
+    # 20 chunks x Euler-1..8 errors: 18 chunks meet 0.1 at 1 step, one at 5, one at 8
+    errors = np.full((8, 20), 0.01)
+    errors[:4, 18] = 0.5
+    errors[:7, 19] = 0.5
+    o = oracle(errors, 0.1)
+    assert list(o.steps) == [1] * 18 + [5, 8]
+    assert o.nfe == pytest.approx((18 + 5 + 8) / 20)
+    assert o.median == 1 and o.share_4x_median == pytest.approx(2 / 20)
+    assert o.uniform_p95 == 5  # 19 of 20 chunks (95%) are within at 5 steps
+    assert o.saving == pytest.approx(5 / 1.55)
+    assert "10.0% of chunks need >= 4x the median" in _heterogeneity(o)
+    errors[:, 0] = 0.5  # one chunk never within: 19 of 20 only from 8 steps on
+    assert oracle(errors, 0.1).uniform_p95 == 8
+    errors[:, 1] = 0.5  # two never within: no uniform N reaches 95%
+    assert oracle(errors, 0.1).uniform_p95 is None
+    assert "no uniform Euler" in _heterogeneity(oracle(errors, 0.1))

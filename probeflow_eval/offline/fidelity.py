@@ -59,6 +59,22 @@ class Oracle:
     )
     unmet: float  #: share of chunks no N <= ORACLE_MAX_STEPS brings within the tolerance
     steps: np.ndarray  #: per chunk (ORACLE_MAX_STEPS + 1 where unmet)
+    #: the fewest uniform Euler steps within the tolerance on >= 95% of chunks (None: no N <= ORACLE_MAX_STEPS)
+    uniform_p95: int | None = None
+
+    @property
+    def median(self) -> float:
+        return float(np.median(self.steps))
+
+    @property
+    def share_4x_median(self) -> float:
+        """How heterogeneous the chunks are: the share needing >= 4x the median chunk's steps."""
+        return float((self.steps >= 4 * self.median).mean())
+
+    @property
+    def saving(self) -> float | None:
+        """What a per-chunk step count could save: uniform_p95 / the oracle's mean NFE."""
+        return None if self.uniform_p95 is None else self.uniform_p95 / self.nfe
 
 
 @dataclasses.dataclass
@@ -134,7 +150,9 @@ def oracle(errors: np.ndarray, tolerance: float) -> Oracle:
     met = ok.any(axis=0)
     steps = np.where(met, ok.argmax(axis=0) + 1, errors.shape[0] + 1)
     with_probe = np.where(steps <= 2, 2, steps + 1)
-    return Oracle(tolerance, float(steps.mean()), float(with_probe.mean()), float(1 - met.mean()), steps)
+    share_ok = ok.mean(axis=1)  # per uniform N
+    uniform = int(np.argmax(share_ok >= 0.95)) + 1 if (share_ok >= 0.95).any() else None
+    return Oracle(tolerance, float(steps.mean()), float(with_probe.mean()), float(1 - met.mean()), steps, uniform)
 
 
 def unique_seeds(seeds: Sequence[int] | None, flag: str = "--seeds") -> list[int] | None:
@@ -330,6 +348,8 @@ def markdown(result: FidelityResult) -> str:
         f"| {100 * o.unmet:.1f}% | |",
         f"| oracle, paying ProbeFlow's 2-evaluation probe | {o.nfe_with_probe:.2f} | | | | | |",
         "",
+        _heterogeneity(o),
+        "",
         f"Replayed in {result.seconds:.1f} s.",
     ]
     return "\n".join(lines)
@@ -367,6 +387,17 @@ def plot_png(result: FidelityResult) -> bytes | None:
     return buffer.getvalue()
 
 
+def _heterogeneity(o: Oracle) -> str:
+    """One sentence: how unequal the chunks' needs are, and what a per-chunk step count could save at most."""
+    share = f"{100 * o.share_4x_median:.1f}% of chunks need >= 4x the median chunk's {o.median:g} steps"
+    if o.uniform_p95 is None:
+        return f"Heterogeneity: {share}; no uniform Euler up to {ORACLE_MAX_STEPS} steps meets the tolerance on 95%."
+    return (
+        f"Heterogeneity: {share}; the fewest uniform Euler steps within the tolerance on 95% of chunks is "
+        f"{o.uniform_p95}, {o.saving:.2f}x the oracle's mean (the most a per-chunk step count could save here)."
+    )
+
+
 def to_json(result: FidelityResult) -> dict[str, Any]:
     o = result.oracle
     return {
@@ -375,7 +406,15 @@ def to_json(result: FidelityResult) -> dict[str, Any]:
         "tolerance": result.tolerance,
         "chunks": result.chunks,
         "rows": [dataclasses.asdict(r) for r in result.rows],
-        "oracle": {"tolerance": o.tolerance, "nfe": o.nfe, "nfe_with_probe": o.nfe_with_probe, "unmet": o.unmet},
+        "oracle": {
+            "tolerance": o.tolerance,
+            "nfe": o.nfe,
+            "nfe_with_probe": o.nfe_with_probe,
+            "unmet": o.unmet,
+            "median": o.median,
+            "share_4x_median": o.share_4x_median,
+            "uniform_p95": o.uniform_p95,
+        },
         "oracle_curve": [list(c) for c in result.oracle_curve],
         "seconds": result.seconds,
     }

@@ -603,3 +603,22 @@ def test_state_keys_train_on_named_columns_and_the_policy_picks_them(dataset, tm
         train_policy(root, tmp_path / "c3", tiny(state_keys=("eef",)))
     with pytest.raises(ValueError, match="has no state_layout"):
         train_policy(dataset, tmp_path / "c4", tiny(state_keys=(".*_pos",)))
+
+
+def test_training_uses_matrix_kernels_not_the_row_by_row_products(dataset, tmp_path, monkeypatch):
+    """RowLinear's row-by-row products keep a closed-loop batch equal to batch 1; in training they made every
+    step ~40x slower (1.3 s instead of 30 ms at batch 256), so training must run inside batch_kernels()."""
+    from probeflow_eval.demos import train as train_module
+    from probeflow_eval.policies import models
+
+    seen: list[bool] = []
+    loss = train_module.fm_loss
+
+    def recording(*args, **kwargs):
+        seen.append(models._ROW_INVARIANT[0])
+        return loss(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "fm_loss", recording)
+    train_policy(dataset, tmp_path / "k", tiny(steps=3))
+    assert seen and not any(seen)
+    assert models._ROW_INVARIANT[0]  # restored for the closed loop

@@ -26,7 +26,14 @@ from probeflow_eval.core._command import command_line
 from probeflow_eval.core._settings import parse_given, setting
 from probeflow_eval.demos.data import DemoDataset, load_dataset
 from probeflow_eval.policies.checkpoint import PolicyConfig, check_checkpoint_out, check_device, save_policy
-from probeflow_eval.policies.models import ARCHITECTURES, EncoderConfig, ModelConfig, ReferenceFlowModel, build_model
+from probeflow_eval.policies.models import (
+    ARCHITECTURES,
+    EncoderConfig,
+    ModelConfig,
+    ReferenceFlowModel,
+    batch_kernels,
+    build_model,
+)
 from probeflow_eval.policies.normalizer import Normalizer
 
 log = logging.getLogger(__name__)
@@ -323,11 +330,14 @@ def train_policy(dataset_dir: str | Path, out_dir: str | Path, config: TrainConf
         model = build_model(model_config)
     model.to(device)
 
-    initial = evaluate_loss(model, data, config.horizon, config.seed)
-    started = time.perf_counter()
-    last_loss = _fit(model, data, config, device)
-    seconds = time.perf_counter() - started
-    final = evaluate_loss(model, data, config.horizon, config.seed)
+    # Training batches are never closed-loop batches: RowLinear's row-by-row products (which keep a batched
+    # episode's actions equal to its batch-1 ones) would make every step ~40x slower here.
+    with batch_kernels():
+        initial = evaluate_loss(model, data, config.horizon, config.seed)
+        started = time.perf_counter()
+        last_loss = _fit(model, data, config, device)
+        seconds = time.perf_counter() - started
+        final = evaluate_loss(model, data, config.horizon, config.seed)
     log.info(
         "trained %s for %d steps in %.1fs: final batch loss %.4f, train loss %.4f (was %.4f)",
         config.arch,

@@ -64,7 +64,7 @@ def test_the_expert_succeeds_through_either_slot(mode):
 
         result = episode(env, act, seed)
         assert result["is_success"] and not result["crashed"]
-        assert result["steps"] < 60
+        assert result["steps"] < 130
         sides.update(np.sign(crossings))
     assert sides == {-1.0 if mode == 0 else 1.0}  # the mode picks the slot
 
@@ -100,7 +100,7 @@ def test_pixels_draw_the_wall_with_its_slots_and_the_point():
     obs, _ = env.reset(seed=0)
     image = obs["pixels"]
     assert image.shape == (96, 64, 3) and image.dtype == np.uint8
-    wall_row = image[int((slots.ARENA_Y[1] - 0.0) / 3.0 * 95)]
+    wall_row = image[int((slots.ARENA_Y[1] - 0.0) / (slots.ARENA_Y[1] - slots.ARENA_Y[0]) * 95)]
     grey = (wall_row == 90).all(axis=1)
     assert 0 < grey.sum() < 64  # the wall, with gaps
     assert not grey[int((slots.SLOT_CENTRES[1] + 0.5) * 63)]  # a slot is open

@@ -203,7 +203,7 @@ register_protocol(
         summary="this project's settings, as in every committed report",
         source="probeflow_eval/envs/libero.py MAX_EPISODE_STEPS (OpenVLA's budgets), envs/metaworld.py",
         suites=("metaworld_mt50", *_LIBERO, "robosuite_tasks", "slots"),
-        budgets={**_LIBERO_BUDGETS, "metaworld_mt50": 500, "slots": 80},
+        budgets={**_LIBERO_BUDGETS, "metaworld_mt50": 500, "slots": 160},
     )
 )
 

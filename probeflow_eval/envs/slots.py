@@ -10,7 +10,7 @@ time (about t = 0.3-0.6): a few Euler steps decode a blend of the two lateral mo
 between the slots. A contact with the wall stops the point for the rest of the episode (a collision stop), so
 the few chunks that branch decide the episode. ``reports/solvers/`` measures what this does to each solver.
 
-Geometry (metres of a 1 x 3 m arena, y up): start at ``x ~ U(-START_X, START_X)``, ``y ~ U(START_Y)``; the wall
+Geometry (metres of a 1 x 6 m arena, y up): start at ``x ~ U(-START_X, START_X)``, ``y ~ U(START_Y)``; the wall
 is the band ``WALL_Y`` with slots of half-width ``SLOT_HALF_WIDTH`` centred at ``x = +-SLOT_GAP / 2``; success is
 ``y >= GOAL_Y``. An action ``(ax, ay)`` in ``Box(-1, 1)`` moves the point by ``STEP * (ax, ay)``, clipped to the
 arena. A step whose path crosses the wall band outside a slot ends at the contact and freezes the point
@@ -32,10 +32,10 @@ from probeflow_eval.envs._suite import Suite
 #: metres moved per unit action per step
 STEP = 0.05
 ARENA_X = (-0.5, 0.5)
-ARENA_Y = (-1.5, 1.5)
+ARENA_Y = (-3.0, 3.0)
 #: starts: x uniform in +-START_X (nearly on the lane, so the lateral position reveals the branch taken)
 START_X = 0.01
-START_Y = (-1.45, -1.2)
+START_Y = (-2.9, -2.65)
 #: where the demonstrations branch towards a slot
 DECISION_Y = -0.25
 #: the wall band (bottom, top)
@@ -43,9 +43,9 @@ WALL_Y = (-0.02, 0.02)
 #: slot centres at +-SLOT_GAP / 2
 SLOT_GAP = 0.24
 SLOT_HALF_WIDTH = 0.03
-GOAL_Y = 1.2
-#: steps per episode (the demonstrations take about 50)
-MAX_EPISODE_STEPS = 80
+GOAL_Y = 2.7
+#: steps per episode (the demonstrations take about 110)
+MAX_EPISODE_STEPS = 160
 
 INSTRUCTIONS = {"two-slots": "pass through either slot in the wall and reach the far side"}
 
@@ -173,15 +173,17 @@ class SlotsEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         xs = np.linspace(*ARENA_X, width)
         ys = np.linspace(ARENA_Y[1], ARENA_Y[0], height)  # row 0 is the top of the arena
 
-        def rows(y0: float, y1: float) -> np.ndarray:
-            return (ys >= y0) & (ys <= y1)
+        half_pixel = (ARENA_Y[1] - ARENA_Y[0]) / (2 * height)
+
+        def rows(y0: float, y1: float) -> np.ndarray:  # at least one pixel row, however small the image
+            return (ys >= y0 - half_pixel) & (ys <= y1 + half_pixel)
 
         wall_rows = rows(WALL_Y[0] - 0.01, WALL_Y[1] + 0.01)
         wall_cols = ~np.array([in_slot(x) for x in xs])
         image[np.ix_(wall_rows, wall_cols)] = (90, 90, 90)
         image[rows(GOAL_Y - 0.01, GOAL_Y + 0.01)] = (60, 170, 60)
         dx, dy = xs[:, None] - self.position[0], ys[None, :] - self.position[1]
-        disk = ((dx**2 + dy**2) <= 0.03**2).T
+        disk = ((dx**2 + dy**2) <= max(0.03, 2 * half_pixel) ** 2).T
         image[disk] = (200, 40, 40) if self.crashed else (40, 80, 200)
         return image
 

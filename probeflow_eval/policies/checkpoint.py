@@ -279,6 +279,7 @@ DEFAULT_POLICIES: dict[str, tuple[str, ...]] = {
     "metaworld_mt50": ("metaworld_wall_multimodal", "metaworld_mt50_multimodal"),
     "libero_object": ("libero_object_scripted",),
     "libero_spatial": ("libero_spatial_rim",),
+    "slots": ("slots_multimodal",),
 }
 
 

@@ -106,3 +106,25 @@ def test_pixels_draw_the_wall_with_its_slots_and_the_point():
     assert not grey[int((slots.SLOT_CENTRES[1] + 0.5) * 63)]  # a slot is open
     assert (image == (40, 80, 200)).all(axis=2).any()  # the point
     assert np.array_equal(env.render(), image)
+
+
+@pytest.mark.slow
+def test_the_bundled_control_policys_chunks_are_heterogeneous_as_its_card_says(tmp_path):
+    """The property the positive control exists for, on a small replay of the bundled policy: most chunks need one
+    or two Euler steps and a minority needs many more, so a per-chunk step count could save >= 2x over the
+    fewest uniform steps that serve 95% of chunks (the card: 3.5x on 112 chunks of seed 3). A retrain that
+    loses this fails here."""
+    from typer.testing import CliRunner
+
+    from probeflow_eval.cli import app
+    from probeflow_eval.offline.fidelity import fidelity
+
+    out = tmp_path / "recorded"
+    res = CliRunner().invoke(app, ["run", "--suite", "slots", "--tasks", "two-slots", "--policy", "slots_multimodal",
+                                   "--solver", "euler:n=50", "--episodes", "8", "--seeds", "3", "--record-chunks",
+                                   "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    oracle = fidelity(out, ["euler:n=2"], tolerance=0.02).oracle
+    assert oracle.median <= 2
+    assert oracle.share_4x_median >= 0.10  # chunks needing >= 4x the median's steps
+    assert oracle.uniform_p95 is not None and oracle.saving >= 2.0

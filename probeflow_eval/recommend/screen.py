@@ -130,19 +130,39 @@ def shortlist(screened: dict[str, Any], euler_steps: int, nfe_budget: float | No
     return ranked + _probeflow_beside(screened, target, euler_steps, nfe_budget, ranked, limit)
 
 
+#: ProbeFlow as published (``n_max`` 10) and as its authors' code ships it (``n_max`` 20): the screened families
+#: that are always judged closed loop (:func:`_probeflow_beside`)
+PROBEFLOW_FAMILIES = ("probeflow", family_label("probeflow", "probeflow:n_max=20"))
+
+
 def _probeflow_beside(
     screened: dict[str, Any], target: float, euler_steps: int, nfe_budget: float | None, ranked: list[Pick], limit: int
 ) -> list[Pick]:
-    """ProbeFlow as published (n_max 10), at its cheapest epsilon meeting E*'s offline error, when the shortlist
-    has room and holds no ProbeFlow: the schedule this tool exists to judge is always on the evidence table,
-    even where it cannot be cheaper than E* (it then loses the decision in plain view)."""
-    if nfe_budget is not None or len(ranked) >= limit or any(p.family.startswith("probeflow") for p in ranked):
+    """ProbeFlow as published (n_max 10) and as released (n_max 20), each when the shortlist holds none of its
+    settings: the schedule this tool exists to judge is always on the evidence table, beyond ``limit`` if need be,
+    even where it cannot be cheaper than E* (it then loses the decision in plain view). At its cheapest epsilon
+    meeting E*'s offline error; where none does, at its most accurate epsilon. An all-chunk mean error can rank an
+    adaptive schedule below uniform Euler where only a minority of chunks decide success: on the ``slots``
+    control ProbeFlow's mean error never reaches Euler-12's (its straight chunks keep Euler-2's error, which
+    costs nothing closed loop), and it was left out until this rule judged it (``reports/recommend/``)."""
+    if nfe_budget is not None:
         return []
-    at_target = pick(measured(screened["families"].get("probeflow", [])), "mean", target, None)
-    if at_target is None:
-        return []
-    why = f"ProbeFlow's cheapest epsilon at Euler-{euler_steps}'s offline error, for comparison"
-    return [Pick("probeflow", why, at_target)]
+    shortlisted = {p.fit.spec for p in ranked}
+    picks = []
+    for family in PROBEFLOW_FAMILIES:
+        options = measured(screened["families"].get(family, []))
+        if not options or shortlisted & {m.spec for m in options}:
+            continue
+        chosen = pick(options, "mean", target, None)
+        why = f"{family}: the cheapest epsilon at Euler-{euler_steps}'s offline error, for comparison"
+        if chosen is None:
+            chosen = min(options, key=lambda m: (m.error_mean, m.nfe))
+            why = (
+                f"{family}: the most accurate epsilon (none meets Euler-{euler_steps}'s offline error, "
+                f"{target:.4g}), for the closed loop to judge"
+            )
+        picks.append(Pick(family, why, chosen))
+    return picks
 
 
 def remeasure(run: Path, test_seeds: list[int], picks: list[Pick]) -> list[Pick]:

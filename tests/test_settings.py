@@ -38,7 +38,7 @@ def test_a_command_takes_every_run_setting_with_the_flag_and_help_its_field_decl
         if name in excluded:
             assert name not in options
             continue
-        assert flag in options[name].opts, (command, name)
+        assert set(flag.split("/")) <= set(options[name].opts + options[name].secondary_opts), (command, name)
         assert options[name].help == text and options[name].default is None  # None: "not given"
 
 
@@ -62,7 +62,7 @@ def test_the_reproducing_command_names_every_setting_back():
     )
     line = config.command("runs/x")
     for name, flag, *_ in run_settings():
-        if name not in ("videos", "record_chunks", *REALTIME):  # off is no flag, as before they existed
+        if name not in ("videos", "record_chunks", "terminate_on_success", *REALTIME):  # off is no flag, as before
             assert flag in line, name
     realtime = RunConfig.resolve(
         tasks="reach-wall-v3", seeds="3", solvers=["euler:n=3"], latency="fixed:ms=20", execution="hold", control_hz=25

@@ -21,16 +21,27 @@ def report_markdown_command(
         "offline chunk error next to closed-loop success, with the rank correlation",
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace a report (and its PNGs) already at --out"),
+    success: str | None = typer.Option(
+        None,
+        "--success",
+        help="which success the tables count: once (complete at some step) or end (complete at the episode's last "
+        "step; differs only for runs made with --no-terminate-on-success)  \\[default: the records' success, "
+        "which is once]",
+    ),
 ) -> None:
     """Paper-style tables (and plots, with the `plots` extra) from stored results only; of a `recommend` output
     directory, its whole story (offline screen, closed-loop evidence, the decision)."""
     from probeflow_eval.report.markdown import write_markdown
+    from probeflow_eval.results.records import check_semantics
 
+    check_semantics(success)  # refused before any input is read or output checked
     if len(runs) == 1 and (runs[0] / "recommend.json").is_file():
         from probeflow_eval.recommend.report import write_report
 
-        if fidelity is not None or title is not None:
-            raise ValueError("a recommend directory's report takes no --fidelity or --title (it has its own)")
+        if fidelity is not None or title is not None or success is not None:
+            raise ValueError(
+                "a recommend directory's report takes no --fidelity, --title or --success (it has its own)"
+            )
         from probeflow_eval.core._command import command_line
 
         line = command_line("report markdown", [("--out", out)], [runs[0]])
@@ -38,7 +49,7 @@ def report_markdown_command(
         return
 
     given = {"title": title} if title is not None else {}  # the default lives in write_markdown
-    path = write_markdown(list(runs), out, fidelity=fidelity, overwrite=overwrite, **given)
+    path = write_markdown(list(runs), out, fidelity=fidelity, overwrite=overwrite, success=success, **given)
     typer.echo(f"wrote {path}")
 
 

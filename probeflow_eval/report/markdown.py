@@ -27,7 +27,7 @@ from probeflow_eval.results.aggregate import (
     realtime_rows,
     solver_family,
 )
-from probeflow_eval.results.records import EpisodeRecord
+from probeflow_eval.results.records import EpisodeRecord, check_semantics, counted_as
 from probeflow_eval.results.tables import (
     baseline_table,
     expert_success_table,
@@ -108,16 +108,21 @@ def write_markdown(
     fidelity: Path | None = None,
     *,
     overwrite: bool = False,
+    success: str | None = None,
 ) -> Path:
     """The report of ``run_dirs``; ``fidelity`` (a JSON written by ``probeflow-eval fidelity --out``) adds the
-    solvers' offline chunk errors next to their closed-loop success, with the rank correlation.
+    solvers' offline chunk errors next to their closed-loop success, with the rank correlation. ``success``
+    (``once`` or ``end``, :data:`~probeflow_eval.results.records.SUCCESS_SEMANTICS`) counts that semantics as
+    success in every table; None: the records' ``success``.
 
     Every input is read and checked first, then every output (the report and the PNGs beside it: refused when
     one is a link, lies in a run directory, is the --fidelity file, or exists without ``overwrite``); only then
     are the figures drawn, and all files are written together, so a failure leaves none of them half made.
     """
     out = Path(out)
+    check_semantics(success)  # bad input is refused before anything is read
     groups, manifests = load_settings(run_dirs)
+    groups = [(setting, counted_as(recs, success)) for setting, recs in groups]
     records = groups[0][1]  # the main tables: the first run's setting; the real-time section compares them all
     offline = read_fidelity(fidelity) if fidelity is not None else None
     partition = _partition(manifests[0]["config"]["suite"])
@@ -141,6 +146,7 @@ def write_markdown(
         [(f.caption, f.path) for f in figures],
         notes,
         _realtime_section(realtime, groups),
+        success,
     )
     pngs = {f.path: _png(f) for f in figures}
     make_dir(out.parent)
@@ -181,10 +187,16 @@ def _markdown(
     figures: list[tuple[str, Path]],
     notes: list[str],
     realtime: list[str],
+    success: str | None = None,
 ) -> str:
     command = command_line(
         "report markdown",
-        [("--out", out), ("--title", None if title == DEFAULT_TITLE else title), ("--fidelity", fidelity)],
+        [
+            ("--out", out),
+            ("--title", None if title == DEFAULT_TITLE else title),
+            ("--fidelity", fidelity),
+            ("--success", success),
+        ],
         positional=run_dirs,
     )
     summaries = stats.summaries
@@ -192,7 +204,7 @@ def _markdown(
     lines = [
         f"# {title}",
         "",
-        _intro(manifests[0], records),
+        _intro(manifests[0], records) + _semantics_text(success, manifests),
         "",
         *batch_notes(summaries),
         markdown_table(summaries),
@@ -241,6 +253,25 @@ def _intro(m0: dict[str, Any], records: list[EpisodeRecord]) -> str:
         "episodes); the 95% interval is Wilson's on all episodes pooled. Steps, NFE and latencies are means per "
         "action chunk (one chunk = one encoder pass + one solve)."
     )
+
+
+def _semantics_text(success: str | None, manifests: list[dict[str, Any]]) -> str:
+    """Which success the tables count, when a run went on after successes (``--no-terminate-on-success``) or the
+    report was asked for one (``--success``)."""
+    ran_on = any(m["config"].get("terminate_on_success") is False for m in manifests)
+    if success is None and not ran_on:
+        return ""  # every episode ended at its first success: once, at the end and success are the same
+    which = {
+        None: "`success` (complete at some step of the episode: `success_once`)",
+        "once": "`success_once` (complete at some step of the episode)",
+        "end": "`success_at_end` (complete at the last step the episode ran)",
+    }[success]
+    how = (
+        "episodes ran to their step budget (`--no-terminate-on-success`)"
+        if ran_on
+        else "every episode ended at its first success, so both semantics are the same"
+    )
+    return f" Success here is {which}; {how}."
 
 
 def batch_notes(summaries: list[Any]) -> list[str]:

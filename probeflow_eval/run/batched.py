@@ -167,12 +167,11 @@ class BatchedUnit:
     def _step(self, slot: Slot) -> None:
         try:
             t0 = time.perf_counter()
-            obs, _, terminated, truncated, info = slot.env.step(slot.queue.popleft())
+            obs, reward, terminated, truncated, info = slot.env.step(slot.queue.popleft())
             slot.tally.env_time += time.perf_counter() - t0
-            slot.tally.steps += 1
+            slot.tally.observe(reward, info)
             if slot.frames is not None:
                 slot.frames.append(slot.env.render())
-            slot.tally.success = slot.tally.success or bool(info.get("is_success", False))
             if not np.all(np.isfinite(obs["state"])):
                 raise SimulationDiverged(f"the simulator returned a non-finite state at step {slot.tally.steps}")
             slot.obs, slot.ended = obs, bool(terminated or truncated)
@@ -190,9 +189,7 @@ class BatchedUnit:
             seed=self.seed,
             episode=slot.episode,
             solver=self.solver,
-            success=slot.tally.success and not failed,
-            env_steps=slot.tally.steps,
-            env_ms=1e3 * slot.tally.env_time / max(slot.tally.steps, 1),
+            **slot.tally.outcome(failed=failed),
             wall_s=time.perf_counter() - slot.started,
             error=slot.error,
             failure=slot.failure,

@@ -119,6 +119,14 @@ class RunConfig:
         None, "--n-action-steps", "actions executed per chunk (default: the policy's)", cli=int
     )
     device: str = setting("cpu", "--device", "torch device")
+    terminate_on_success: bool = setting(
+        True,
+        "--terminate-on-success/--no-terminate-on-success",
+        "end each episode at its first success, as lerobot-eval, OpenVLA and openpi do; --no-terminate-on-success "
+        "runs every episode to its step budget (ManiSkill's ignore_terminations), where a record's success_once "
+        "and success_at_end can differ (`report markdown --success end`)",
+        cli=bool,
+    )
     videos: int = setting(
         0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)", cli=int
     )
@@ -231,6 +239,8 @@ class RunConfig:
         for name in ("videos", "record_chunks"):
             if not data[name]:
                 del data[name]  # absent means off, so run directories made before the option still resume
+        if data["terminate_on_success"]:
+            del data["terminate_on_success"]  # absent means on: every run made before the option ended there
         for name in ("latency", "execution", "control_hz"):
             if data[name] == _DEFAULTS[name]:
                 del data[name]  # absent means synchronous, so manifests made before real-time runs are unchanged
@@ -257,6 +267,8 @@ class RunConfig:
                 flags.append((flag, ",".join(map(str, value))))
             elif f.name == "videos":
                 flags.append((flag, value or None))  # off is no flag, as before the option existed
+            elif f.name == "terminate_on_success":
+                flags.append((flag.split("/")[1], True) if not value else (flag, None))  # on (the default): no flag
             elif f.name in ("batch", "latency", "execution"):
                 flags.append((flag, value if value != _DEFAULTS[f.name] else None))  # the default is no flag
             else:
@@ -272,6 +284,7 @@ class RunConfig:
         if self.max_steps != protocol.max_steps(self.suite):
             line += f"; --max-steps {self.max_steps} replaces its budget"
         line += f"; --batch {self.batch}" if self.batch > 1 else ""
+        line += "; episodes run to the budget (--no-terminate-on-success)" if not self.terminate_on_success else ""
         if self.realtime is not None:
             from probeflow_eval.run.realtime_config import describe
 
@@ -485,8 +498,9 @@ def _check_counts(c: RunConfig) -> None:
     if not is_int(c.batch) or not 1 <= c.batch <= MAX_BATCH:
         raise ValueError(f"--batch must be an int in 1..{MAX_BATCH}, got {c.batch!r}")
     check_int(c.max_steps, "--max-steps", 1, MAX_EPISODE_STEPS)
-    if not isinstance(c.record_chunks, bool):
-        raise ValueError(f"record_chunks must be true or false, got {c.record_chunks!r}")
+    for name in ("record_chunks", "terminate_on_success"):
+        if not isinstance(getattr(c, name), bool):
+            raise ValueError(f"{name} must be true or false, got {getattr(c, name)!r}")
     check_int(c.videos, "--videos", 0, MAX_EPISODES)
     if not c.tasks:
         raise ValueError("give at least one task (--tasks), or a policy that lists its tasks")

@@ -87,9 +87,9 @@ def run_episode(
     except Cancelled as err:
         raise EpisodeCancelled(name) from err
     except PolicyFailure as err:  # the policy's doing: a counted failure, with the reason
-        failure, tally.success = f"{type(err).__name__}: {err}", False
+        failure = f"{type(err).__name__}: {err}"
     except Exception as err:  # noqa: BLE001 - a machine fault is recorded as an error, not an outcome
-        error, tally.success = f"{type(err).__name__}: {err}", False
+        error = f"{type(err).__name__}: {err}"
     return record_of(
         policy.chunk_stats,
         suite=suite,
@@ -97,9 +97,7 @@ def run_episode(
         seed=seed,
         episode=episode,
         solver=solver,
-        success=tally.success,
-        env_steps=tally.steps,
-        env_ms=1e3 * tally.env_time / max(tally.steps, 1),
+        **tally.outcome(failed=error is not None or failure is not None),
         wall_s=time.perf_counter() - started,
         error=error,
         failure=failure,
@@ -112,8 +110,32 @@ class Tally:
     """What an episode got to before it ended or raised."""
 
     steps: int = 0
-    success: bool = False
+    success: bool = False  #: complete at some step so far (``success_once``)
+    success_now: bool = False  #: complete at the last step taken (``success_at_end`` once the episode ends)
     env_time: float = 0.0
+    sum_reward: float = 0.0
+    max_reward: float = math.nan
+
+    def observe(self, reward: Any, info: dict[str, Any]) -> None:
+        """Count one env step's reward and success (every loop's step, batched or not, goes through here)."""
+        self.steps += 1
+        self.success_now = bool(info.get("is_success", False))
+        self.success = self.success or self.success_now
+        reward = float(reward)
+        self.sum_reward += reward
+        self.max_reward = reward if math.isnan(self.max_reward) else max(self.max_reward, reward)
+
+    def outcome(self, *, failed: bool) -> dict[str, Any]:
+        """The record's outcome fields; a policy failure or a machine error is no success, whatever came before."""
+        return {
+            "success": self.success and not failed,
+            "success_once": self.success and not failed,
+            "success_at_end": self.success_now and not failed,
+            "env_steps": self.steps,
+            "env_ms": 1e3 * self.env_time / max(self.steps, 1),
+            "sum_reward": self.sum_reward if self.steps else math.nan,
+            "max_reward": self.max_reward,
+        }
 
 
 def _roll(
@@ -145,12 +167,11 @@ def env_step(
 ) -> tuple[dict[str, Any], bool]:
     """One env step counted into ``tally``: (the observation, whether the episode ended)."""
     t0 = time.perf_counter()
-    obs, _, terminated, truncated, info = env.step(action)
+    obs, reward, terminated, truncated, info = env.step(action)
     tally.env_time += time.perf_counter() - t0
-    tally.steps += 1
+    tally.observe(reward, info)
     if on_frame is not None:
         on_frame(env.render())
-    tally.success = tally.success or bool(info.get("is_success", False))
     if not np.all(np.isfinite(obs["state"])):
         raise SimulationDiverged(f"the simulator returned a non-finite state at step {tally.steps}")
     return obs, bool(terminated or truncated)

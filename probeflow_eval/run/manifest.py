@@ -62,6 +62,7 @@ CONFIG = (
     Field("device", "a torch device name (a non-empty string)", _name),
     Field("protocol", "a protocol name (a non-empty string)", _name),
     Field("record_chunks", "true or false", lambda v: isinstance(v, bool)),
+    Field("terminate_on_success", "true or false", lambda v: isinstance(v, bool)),
     Field("videos", "an int >= 0", _at_least(0)),
     Field("batch", "an int >= 1", _at_least(1)),
     Field("latency", "a latency model spec (a non-empty string)", _name),

@@ -102,6 +102,7 @@ class Worker:
                 self.config.suite, task, self.env_options, any_image_size=self.info.any_image_size
             )
             options["max_episode_steps"] = self.config.max_steps  # the protocol's budget unless --max-steps
+            options["terminate_on_success"] = self.config.terminate_on_success
             self.envs[task, video, slot] = make_env(self.config.suite, task, **options, **extra)
         return self.envs[task, video, slot]
 

@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 # torch is pinned: 2.13.0 is the CPU build on this disk; an unpinned torch pulls a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
-EXTRAS ?= dev,metaworld,libero,train,plots,ray
+EXTRAS ?= dev,metaworld,libero,train,plots,ray,video
 export MUJOCO_GL ?= egl
 # LeRobot's policies (lerobot:PATH_OR_HUB_ID) need lerobot 0.7, which needs Python 3.12: a second env beside .venv.
 # Its torch (2.14.1, a CUDA build for cp312, from PyPI) and lerobot pins are fixed; ~2.5 min and ~8 GB from clean.
@@ -13,7 +13,7 @@ LEROBOT_VENV ?= .venv-lerobot
 LEROBOT_PYTHON ?= $(shell p=$$(pyenv prefix 3.12.1 2>/dev/null) && echo $$p/bin/python3.12 || command -v python3.12)
 LEROBOT_PY := $(LEROBOT_VENV)/bin/python
 LEROBOT_TORCH ?= torch==2.14.1 torchvision==0.29.1
-LEROBOT_EXTRAS ?= dev,metaworld,libero,lerobot
+LEROBOT_EXTRAS ?= dev,metaworld,libero,lerobot,video
 LEROBOT_TESTS := tests/lerobot_adapter
 
 .PHONY: run test test-fast bench install lerobot clean

@@ -222,7 +222,7 @@ BOUNDS = [
     pytest.param([*RUN, "--protocol", " "], f"--protocol must be one of {PROTOCOLS}", id="run-protocol-blank"),
     pytest.param([*RUN, "--policy", ""], "--policy must be a bundled policy name", id="run-policy-empty"),
     pytest.param([*RUN, "--max-steps", BIG], f"--max-steps must be an int in 1..10000, got {BIG}", id="run-steps"),
-    pytest.param([*RUN, "--videos", BIG], f"--videos must be an int in 0..1000, got {BIG}", id="run-videos"),
+    pytest.param([*RUN, "--videos", BIG], "--videos must be a count in 0..1000 (the first N", id="run-videos"),
     pytest.param(
         ["sweep", "epsilon", "--values", "0.01", *BASE[:-2], "--protocol", ""],
         f"--protocol must be one of {PROTOCOLS}",

@@ -191,7 +191,7 @@ def run_args(checkpoint: Path, out: Path) -> list:
 @pytest.fixture(scope="module")
 def recorded(checkpoint, tmp_path_factory) -> Path:
     """A finished run of two solvers, one episode each, with their chunks and videos (made once per module)."""
-    pytest.importorskip("PIL")
+    pytest.importorskip("av")
     out = tmp_path_factory.mktemp("links") / "run"
     res = invoke(*run_args(checkpoint, out))
     assert res.exit_code == 0, res.output
@@ -210,10 +210,7 @@ def resumable(recorded: Path, tmp_path: Path) -> tuple[Path, Path, Path]:
     records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     undone = next(r for r in records if r["solver"].startswith("probeflow"))
     path.write_text("".join(json.dumps(r) + "\n" for r in records if r is not undone))
-    gif, chunks = (
-        run / "videos" / f"{TASK}__probeflow__seed0_ep0.gif",
-        chunk_file(run, EpisodeRecord.from_json(undone).key()),
-    )
+    gif, chunks = run / undone["video"], chunk_file(run, EpisodeRecord.from_json(undone).key())
     gif.unlink()
     chunks.unlink()
     return run, gif, chunks

@@ -346,7 +346,7 @@ def test_unknown_backend_is_refused(checkpoint, tmp_path):
 
 
 def test_videos_of_the_first_episodes(checkpoint, tmp_path):
-    pytest.importorskip("PIL")
+    av = pytest.importorskip("av")
     res = CliRunner().invoke(
         app,
         [
@@ -368,12 +368,11 @@ def test_videos_of_the_first_episodes(checkpoint, tmp_path):
         ],
     )
     assert res.exit_code == 0, res.output
-    gifs = sorted(p.name for p in (tmp_path / "r" / "videos").iterdir())
-    assert gifs == ["reach-v3__euler:n=2__seed0_ep0.gif"]
-    from PIL import Image
-
-    with Image.open(tmp_path / "r" / "videos" / gifs[0]) as gif:
-        assert gif.n_frames == 4  # the reset frame + 3 steps
+    videos = sorted(p.name for p in (tmp_path / "r" / "videos").iterdir())
+    assert videos == ["reach-v3_seed0_ep0_euler-n-2_failure.mp4"]  # 3 steps never reach the goal
+    with av.open(str(tmp_path / "r" / "videos" / videos[0])) as clip:
+        frames = [f.to_ndarray(format="rgb24") for f in clip.decode(video=0)]
+    assert len(frames) == 4 and frames[0].shape == (128, 128, 3)  # the reset frame + 3 steps, MetaWorld's camera
 
 
 def _spawned_workers(parent: int) -> list[int]:

@@ -28,7 +28,7 @@ RECOMMENDED = ("policy", "suite", "tasks", "episodes", "max_steps", "protocol", 
     ("command", "excluded"),
     [
         ("run", ()),
-        ("sweep", ("videos", "record_chunks")),
+        ("sweep", ("videos", "video_format", "record_chunks")),
         ("recommend", tuple(f for f in FIELDS if f not in RECOMMENDED)),
     ],
 )
@@ -62,7 +62,7 @@ def test_the_reproducing_command_names_every_setting_back():
     )
     line = config.command("runs/x")
     for name, flag, *_ in run_settings():
-        if name not in ("videos", "record_chunks", "terminate_on_success", *REALTIME):  # off is no flag, as before
+        if name not in ("videos", "video_format", "record_chunks", "terminate_on_success", *REALTIME):  # no flag
             assert flag in line, name
     realtime = RunConfig.resolve(
         tasks="reach-wall-v3", seeds="3", solvers=["euler:n=3"], latency="fixed:ms=20", execution="hold", control_hz=25

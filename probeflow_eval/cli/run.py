@@ -46,7 +46,7 @@ def _base_help() -> str:
 
 
 @boundary
-@run_flags(exclude=("videos", "record_chunks"))
+@run_flags(exclude=("videos", "video_format", "record_chunks"))
 def sweep_command(
     settings: dict[str, Any],
     parameter: str = typer.Argument(..., help=_sweep_help()),

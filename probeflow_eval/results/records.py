@@ -60,6 +60,8 @@ class EpisodeRecord:
     #: complete at the last step the episode ran (ManiSkill's ``success_at_end``); differs from ``success_once``
     #: only when the episode went on after a success (``run --no-terminate-on-success``); None: ``success``
     success_at_end: bool | None = None
+    #: the episode's video, relative to the run directory (``run --videos``); None: none, and left out of the JSON
+    video: str | None = None
     sum_reward: float = math.nan  #: the env's rewards summed over the episode's steps (lerobot-eval's sum_reward)
     max_reward: float = math.nan  #: the largest of them (lerobot-eval's max_reward); NaN: no step, or not recorded
 
@@ -75,11 +77,12 @@ class EpisodeRecord:
 
     def to_json(self) -> dict[str, Any]:
         """A plain dict; NaN stays NaN here and becomes null in ``_json.dumps``. ``chunk_batch`` is left out at
-        batch 1 and ``chunk_delay`` without a latency model, so records of such runs read as they always did."""
+        batch 1, ``chunk_delay`` without a latency model and ``video`` without one, so records of such runs read as
+        they always did."""
         out = {
             f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)
         }
-        for name in ("chunk_batch", "chunk_delay"):
+        for name in ("chunk_batch", "chunk_delay", "video"):
             if not out[name]:
                 del out[name]
         return out
@@ -100,7 +103,7 @@ class EpisodeRecord:
         try:
             rec = cls(
                 **{name: _str(data, name) for name in ("suite", "task", "solver")},
-                **{name: _str(data, name, optional=True) for name in ("error", "failure")},
+                **{name: _str(data, name, optional=True) for name in ("error", "failure", "video")},
                 **{name: _int(data[name], name) for name in ("seed", "episode", "env_steps", "chunks")},
                 success=_bool(data["success"]),
                 **{name: _bool(data[name], name) for name in ("success_once", "success_at_end") if name in data},

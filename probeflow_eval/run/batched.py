@@ -41,7 +41,7 @@ class Slot:
     obs: dict[str, Any]
     instruction: str | None
     started: float
-    frames: list[np.ndarray] | None
+    frames: Any  #: the episode's video clip (``run.video.Clip``: ``append(frame)``), or None
     queue: collections.deque = dataclasses.field(default_factory=collections.deque)
     history: collections.deque = dataclasses.field(default_factory=collections.deque)
     stats: list[Any] = dataclasses.field(default_factory=list)
@@ -95,6 +95,9 @@ class BatchedUnit:
     def _cancelled(self) -> EpisodeCancelled:
         """The run is stopping: no episode in flight is recorded, whatever it got to (they run again on resume)."""
         in_flight = sum(s is not None for s in self.slots)
+        for s in self.slots:
+            if s is not None and s.frames is not None:
+                s.frames.close()  # their clips are dropped: released now, never left to the garbage collector
         return EpisodeCancelled(f"{self.task} seed {self.seed} under {self.solver}: {in_flight} in flight")
 
     # ---------------------------------------------------------------- a slot's life
@@ -107,12 +110,13 @@ class BatchedUnit:
             {},
             None,
             time.perf_counter(),
-            [] if wants_video else None,
+            None,
             inputs=[] if self.worker.chunk_dir is not None else None,
         )
         slot.history = collections.deque(maxlen=self.policy.n_obs_steps)
         try:
             slot.env = self.worker.slot_env(self.task, wants_video, index)
+            slot.frames = self.worker.clip(slot.env) if wants_video else None
             slot.obs, info = slot.env.reset(seed=scene)
             slot.instruction = info.get("instruction")
             if slot.frames is not None:

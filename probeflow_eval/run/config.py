@@ -17,6 +17,7 @@ from typing import Any
 from probeflow_eval.core._checks import check_int, is_int
 from probeflow_eval.core._command import command_line, with_default
 from probeflow_eval.core._settings import declared, parse_given, setting
+from probeflow_eval.run.video import FORMATS, check_videos, parse_videos
 from probeflow_eval.solvers import Solver, canonical_spec, make_solver
 
 #: The paper's comparison set (Table I): fixed Euler 50/20/10/3, AB2-10, RK45 and ProbeFlow's defaults.
@@ -127,8 +128,15 @@ class RunConfig:
         "and success_at_end can differ (`report markdown --success end`)",
         cli=bool,
     )
-    videos: int = setting(
-        0, "--videos", "GIFs of the first N episodes of the first seed, per task and solver (renders: slow)", cli=int
+    videos: int | str = setting(
+        0,
+        "--videos",
+        "videos per task and solver (renders: slow): N (the first N episodes of the first seed), all (every "
+        "episode) or failures (every failed one), as videos/TASK_seedS_epE_SOLVER_{success,failure}.mp4",
+        parse=lambda raw, _suite: parse_videos(raw),
+    )
+    video_format: str = setting(
+        "mp4", "--video-format", "mp4 (H.264 through PyAV, the video extra) or gif (Pillow), for --videos"
     )
     record_chunks: bool = setting(
         False,
@@ -239,6 +247,8 @@ class RunConfig:
         for name in ("videos", "record_chunks"):
             if not data[name]:
                 del data[name]  # absent means off, so run directories made before the option still resume
+        if data["video_format"] == _DEFAULTS["video_format"]:
+            del data["video_format"]  # absent means mp4: the identity of runs made before the option is unchanged
         if data["terminate_on_success"]:
             del data["terminate_on_success"]  # absent means on: every run made before the option ended there
         for name in ("latency", "execution", "control_hz"):
@@ -269,7 +279,7 @@ class RunConfig:
                 flags.append((flag, value or None))  # off is no flag, as before the option existed
             elif f.name == "terminate_on_success":
                 flags.append((flag.split("/")[1], True) if not value else (flag, None))  # on (the default): no flag
-            elif f.name in ("batch", "latency", "execution"):
+            elif f.name in ("batch", "latency", "execution", "video_format"):
                 flags.append((flag, value if value != _DEFAULTS[f.name] else None))  # the default is no flag
             else:
                 flags.append((flag, value))
@@ -501,7 +511,8 @@ def _check_counts(c: RunConfig) -> None:
     for name in ("record_chunks", "terminate_on_success"):
         if not isinstance(getattr(c, name), bool):
             raise ValueError(f"{name} must be true or false, got {getattr(c, name)!r}")
-    check_int(c.videos, "--videos", 0, MAX_EPISODES)
+    check_videos(c.videos)
+    FORMATS.get(c.video_format)  # an unknown format names the known ones
     if not c.tasks:
         raise ValueError("give at least one task (--tasks), or a policy that lists its tasks")
 

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from probeflow_eval.core._checks import is_int
+from probeflow_eval.run.video import ALL, FAILURES, FORMATS
 
 FORMAT, VERSION = "probeflow-run", 2
 
@@ -63,7 +64,8 @@ CONFIG = (
     Field("protocol", "a protocol name (a non-empty string)", _name),
     Field("record_chunks", "true or false", lambda v: isinstance(v, bool)),
     Field("terminate_on_success", "true or false", lambda v: isinstance(v, bool)),
-    Field("videos", "an int >= 0", _at_least(0)),
+    Field("videos", f"an int >= 0, '{ALL}' or '{FAILURES}'", lambda v: _at_least(0)(v) or v in (ALL, FAILURES)),
+    Field("video_format", f"one of {', '.join(FORMATS.names())}", lambda v: isinstance(v, str) and v in FORMATS),
     Field("batch", "an int >= 1", _at_least(1)),
     Field("latency", "a latency model spec (a non-empty string)", _name),
     Field("execution", "an execution strategy spec (a non-empty string)", _name),

@@ -19,6 +19,7 @@ from probeflow_eval.run.backends import SerialBackend, make_backend
 from probeflow_eval.run.config import RunConfig
 from probeflow_eval.run.interrupt import Interrupt, RunInterrupted
 from probeflow_eval.run.rundir import EPISODES, MANIFEST, RunDir, read_manifest, scan_episodes
+from probeflow_eval.run.video import FORMATS
 from probeflow_eval.run.worker import Worker, make_units
 
 
@@ -100,6 +101,8 @@ def preflight(config: RunConfig, out: Path) -> Worker:
         if config.videos:
             stage = "rendering a video frame"
             env.render()
+            stage = f"encoding a test {config.video_format} video"
+            FORMATS.get(config.video_format).check()  # a missing encoder is refused here, not per episode
     except (ValueError, FileNotFoundError) as err:
         raise PreflightError(f"preflight ({stage}): {err}") from None
     except Exception as err:  # noqa: BLE001 - any failure here would fail every episode the same way
@@ -138,6 +141,7 @@ class _Progress:
         self.labels = run.labels
         self.wins: Counter[str] = Counter()
         self.runs: Counter[str] = Counter()
+        self.videos = 0 if config.videos else None  #: videos this command wrote (``--videos``)
         self.bar = progress_bar(enabled)
         self.handle = self.bar.add_task("episodes", total=_total(config), completed=len(run.done), sr="")
 
@@ -145,6 +149,9 @@ class _Progress:
         self.wins[rec.solver] += rec.success
         self.runs[rec.solver] += 1
         sr = "  ".join(f"{self.labels.get(s, s)}: {self.wins[s] / n:.2f}" for s, n in self.runs.items())
+        if self.videos is not None:
+            self.videos += rec.video is not None
+            sr += f"  videos: {self.videos}"
         self.bar.update(self.handle, advance=1, description=f"{rec.task} seed {rec.seed}", sr=sr)
 
     def __enter__(self) -> _Progress:

@@ -20,6 +20,7 @@ from typing import Any
 from probeflow_eval.core._process import die_with_parent, listen, worker_signals
 from probeflow_eval.results.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig
+from probeflow_eval.run.video import VIDEOS, Clip, keeps, video_name, wants_video, write_clip
 
 Emit = Callable[[EpisodeRecord], None]
 
@@ -84,7 +85,7 @@ class Worker:
         )
         self.policy.warmup()
         self.envs: dict[tuple[str, bool, int], Any] = {}
-        self.video_dir = run_dir / "videos" if run_dir is not None and config.videos else None
+        self.video_dir = run_dir / VIDEOS if run_dir is not None and config.videos else None
         self.chunk_dir = run_dir if config.record_chunks else None
         if self.chunk_dir is not None:
             self.policy.recorded_inputs = []
@@ -101,6 +102,9 @@ class Worker:
             options = self.protocol.env_options(
                 self.config.suite, task, self.env_options, any_image_size=self.info.any_image_size
             )
+            size = self.protocol.render_size(self.config.suite)
+            if video and size is not None and "image_size" not in options:  # no camera: film at the protocol's size
+                options["image_size"] = size
             options["max_episode_steps"] = self.config.max_steps  # the protocol's budget unless --max-steps
             options["terminate_on_success"] = self.config.terminate_on_success
             self.envs[task, video, slot] = make_env(self.config.suite, task, **options, **extra)
@@ -138,7 +142,12 @@ class Worker:
             batched.run(todo, lambda e: self._wants_video(unit, e), finish)
 
     def _wants_video(self, unit: Unit, episode: int) -> bool:
-        return self.video_dir is not None and unit.seed == self.config.seeds[0] and episode < self.config.videos
+        c = self.config
+        return self.video_dir is not None and wants_video(c.videos, unit.seed, c.seeds[0], episode)
+
+    def clip(self, env: Any) -> Clip:
+        """A new episode video at the env's own frame rate (its ``render_fps``: the simulator's control rate)."""
+        return Clip(self.config.video_format, int(env.metadata.get("render_fps", 20)))
 
     def _episode(self, unit: Unit, episode: int, choice: Any, should_stop: Callable[[], bool]) -> EpisodeRecord:
         """One episode and the files that go with its record; a failed write makes the record an error."""
@@ -146,7 +155,6 @@ class Worker:
 
         c = self.config
         video = self._wants_video(unit, episode)
-        frames: list = []
         self.policy.solver = choice.solver
         errored = functools.partial(
             EpisodeRecord.errored, suite=c.suite, task=unit.task, seed=unit.seed, episode=episode, solver=choice.spec
@@ -155,36 +163,43 @@ class Worker:
             env = self._env(unit.task, video)
         except Exception as err:  # noqa: BLE001 - an env that cannot be built is a machine error, not an outcome
             return errored(error=f"building the env: {type(err).__name__}: {err}")
-        rec = run_episode(
-            env,
-            self.policy,
-            suite=c.suite,
-            task=unit.task,
-            seed=unit.seed,
-            episode=episode,
-            solver=choice.spec,
-            on_frame=frames.append if video else None,
-            should_stop=should_stop,
-            realtime=c.realtime,
-        )
-        return self._files(unit, episode, choice, rec, frames if video else None, self.policy.recorded_inputs)
+        clip = self.clip(env) if video else None
+        try:
+            rec = run_episode(
+                env,
+                self.policy,
+                suite=c.suite,
+                task=unit.task,
+                seed=unit.seed,
+                episode=episode,
+                solver=choice.spec,
+                on_frame=clip.append if clip is not None else None,
+                should_stop=should_stop,
+                realtime=c.realtime,
+            )
+        except BaseException:  # a cancelled episode: its clip is dropped, and released now
+            if clip is not None:
+                clip.close()
+            raise
+        return self._files(unit, episode, choice, rec, clip, self.policy.recorded_inputs)
 
     def _files(
-        self, unit: Unit, episode: int, choice: Any, rec: EpisodeRecord, frames: list | None, inputs: list | None
+        self, unit: Unit, episode: int, choice: Any, rec: EpisodeRecord, clip: Clip | None, inputs: list | None
     ) -> EpisodeRecord:
-        """Write the episode's video and recorded chunks, then return its record (an error if a write failed)."""
-        video = frames is not None
-        try:
-            if video:
-                from probeflow_eval.run.video import write_video
+        """Write the episode's video and recorded chunks, then return its record (an error if a write failed).
 
-                name = f"{unit.task}__{choice.label.replace('/', '-')}__seed{unit.seed}_ep{episode}.gif"
-                write_video(self.video_dir / name, frames, root=self.video_dir.parent)
+        An episode stopped by a machine error gets no video (it has no outcome, and reruns on resume); under
+        ``--videos failures`` a successful one's clip is dropped here, once its outcome is known."""
+        try:
+            if clip is not None and not rec.is_error and keeps(self.config.videos, rec.success):
+                name = video_name(rec.task, rec.seed, rec.episode, rec.solver, rec.success, clip.format.suffix)
+                write_clip(self.video_dir / name, clip, root=self.video_dir.parent)
+                rec = dataclasses.replace(rec, video=f"{VIDEOS}/{name}")
             if self.chunk_dir is not None:  # before the record: a record on disk always has its chunks
                 from probeflow_eval.run.chunks import write_chunks
 
                 write_chunks(self.chunk_dir, rec.key(), inputs)
-        except OSError as err:  # a full disk: the episode's files are missing, so it has no usable record
+        except OSError as err:  # a full disk, a failing encoder: the episode's files are missing, so no usable record
             return dataclasses.replace(
                 EpisodeRecord.errored(
                     suite=rec.suite,
@@ -196,6 +211,9 @@ class Worker:
                 ),
                 wall_s=rec.wall_s,
             )
+        finally:
+            if clip is not None:
+                clip.close()
         return rec
 
     def close(self) -> None:

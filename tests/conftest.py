@@ -42,6 +42,20 @@ def checkpoint(tmp_path_factory):
     return root / "ckpt"
 
 
+@pytest.fixture(scope="session")
+def slots_policy(tmp_path_factory):
+    """A tiny policy of the ``slots`` suite (numpy, no simulator), collected and trained in seconds."""
+    root = tmp_path_factory.mktemp("slots")
+    cli = CliRunner()
+    res = cli.invoke(app, ["collect", "--suite", "slots", "--tasks", "two-slots", "--style", "slot_choice",
+                           "--episodes", "4", "--max-steps", "80", "--out", str(root / "demos")])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    res = cli.invoke(app, ["train", "--data", str(root / "demos"), "--out", str(root / "ckpt"), "--steps", "20",
+                           "--batch-size", "32", "--width", "32", "--blocks", "1", "--no-progress"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    return root / "ckpt"
+
+
 #: fixtures that run a simulator: a test that uses one is a ``sim`` test whether or not it says so, so
 #: ``make test-fast`` (``-m "not sim and not slow and not system"``) never starts MetaWorld or LIBERO
 SIM_FIXTURES = frozenset({"checkpoint"})

@@ -1,7 +1,7 @@
 """``run --videos N|all|failures`` and ``--video-format``: which episodes are filmed, the MP4 (H.264) each one
 gets, its name, and what a bad value, a missing encoder or a failing one does.
 
-Runs on the ``slots`` suite (numpy, no simulator) with a tiny policy trained here in seconds."""
+Runs on the ``slots`` suite (numpy, no simulator) with the tiny policy of ``conftest.slots_policy``."""
 
 from __future__ import annotations
 
@@ -16,19 +16,6 @@ from probeflow_eval.cli import app
 
 av = pytest.importorskip("av")
 TASK = "two-slots"
-
-
-@pytest.fixture(scope="module")
-def slots_policy(tmp_path_factory):
-    root = tmp_path_factory.mktemp("slots")
-    cli = CliRunner()
-    res = cli.invoke(app, ["collect", "--suite", "slots", "--tasks", TASK, "--style", "slot_choice", "--episodes", "4",
-                           "--max-steps", "80", "--out", str(root / "demos")])  # fmt: skip
-    assert res.exit_code == 0, res.output
-    res = cli.invoke(app, ["train", "--data", str(root / "demos"), "--out", str(root / "ckpt"), "--steps", "20",
-                           "--batch-size", "32", "--width", "32", "--blocks", "1", "--no-progress"])  # fmt: skip
-    assert res.exit_code == 0, res.output
-    return root / "ckpt"
 
 
 def run(policy, out, *extra):

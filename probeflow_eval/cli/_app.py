@@ -54,6 +54,9 @@ report_app.command("markdown", epilog="Example: probeflow-eval report markdown r
     report.report_markdown_command
 )
 report_app.command("experts", epilog="Example: probeflow-eval report experts data/demos")(report.report_experts_command)
+report_app.command("eval-info", epilog="Example: probeflow-eval report eval-info runs/x --out runs_x_eval_info")(
+    report.report_eval_info_command
+)
 app.add_typer(report_app, name="report", rich_help_panel="Reports")
 
 

@@ -68,3 +68,28 @@ def report_experts_command(
         typer.echo(expert_table(list(data)))
         return
     typer.echo(f"wrote {write_experts(list(data), out, overwrite=overwrite)}")
+
+
+@boundary
+def report_eval_info_command(
+    run: Path = typer.Argument(..., help="a run directory written by `probeflow-eval run`"),
+    out: Path = typer.Option(
+        Path("eval_info"), "--out", help="folder for one <solver>.json per solver (outside the run directory)"
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace files already in --out"),
+) -> None:
+    """The run's results in lerobot-eval 0.7.1's eval_info.json schema, one file per solver, from stored records
+    only (runs under --protocol lerobot write them into their own eval_info/ as they finish)."""
+    from probeflow_eval.core._io import check_outputs, make_dir, write_together
+    from probeflow_eval.report.markdown import refuse_inside
+    from probeflow_eval.results.eval_info import eval_info_files
+    from probeflow_eval.run.episode import episode_seed
+    from probeflow_eval.run.rundir import read_run
+
+    manifest, records = read_run(run)
+    files = {out / name: data for name, data in eval_info_files(records, manifest, episode_seed).items()}
+    refuse_inside(list(files), [run], "run directory")
+    check_outputs(list(files), overwrite=overwrite)
+    make_dir(out)
+    for path in write_together(files):
+        typer.echo(f"wrote {path}")

@@ -41,6 +41,13 @@ class OutputError(ValueError):
     """An output that must not be written (a link, an input of the same command, an existing file)."""
 
 
+def plain_name(text: str) -> str:
+    """``text`` in plain file-name characters (``euler:n=10`` -> ``euler-n-10``): video and eval_info names."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-.") or "x"
+
+
 def refuse_link(path: str | Path) -> Path:
     """``path``, or OutputError when it is a symbolic link (probeflow-eval never writes through one)."""
     path = Path(path)

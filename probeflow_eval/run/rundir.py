@@ -45,7 +45,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from probeflow_eval.core._io import check_dir, make_dir, open_append, open_lock, refuse_link, write_all
+from probeflow_eval.core._io import check_dir, make_dir, open_append, open_lock, refuse_link, write_all, write_together
 from probeflow_eval.core._json import dumps, write_atomic
 from probeflow_eval.results.records import EpisodeRecord, RecordKey
 from probeflow_eval.run.config import RunConfig, canonical_identity, canonical_spec
@@ -274,6 +274,16 @@ class RunDir:
             data["throughput"] = throughput
         write_atomic(self.path / SUMMARY, dumps(data, indent=2) + "\n")
 
+    def write_eval_info(self) -> None:
+        """``eval_info/<solver>.json``: the run in lerobot-eval 0.7.1's ``eval_info.json`` schema, one file per
+        solver (``probeflow_eval.results.eval_info``), all replaced together."""
+        from probeflow_eval.results.eval_info import EVAL_INFO, eval_info_files
+        from probeflow_eval.run.episode import episode_seed
+
+        folder = make_dir(self.path / EVAL_INFO, root=self.path)
+        files = eval_info_files(self.records, read_manifest(self.path), episode_seed)
+        write_together({folder / name: data for name, data in files.items()}, root=self.path)
+
     def close(self) -> None:
         if self._episodes_fd is not None:
             os.close(self._episodes_fd)
@@ -386,11 +396,12 @@ def _refuse_linked_members(path: Path, config: RunConfig) -> None:
     """A run directory someone handed over may hold links planted to redirect our writes: refuse it whole, before
     anything is written: its files, the folders below it the run writes into (``videos/``, ``chunks/<task>/``)
     and the files in those (their writers refuse a link planted later, too)."""
+    from probeflow_eval.results.eval_info import EVAL_INFO
     from probeflow_eval.run.video import VIDEOS
 
     for name in MEMBERS:
         refuse_link(path / name)
-    for folder in (path / VIDEOS, *(path / CHUNKS / task for task in config.tasks)):
+    for folder in (path / VIDEOS, path / EVAL_INFO, *(path / CHUNKS / task for task in config.tasks)):
         check_dir(folder, root=path)
         if folder.is_dir():
             with os.scandir(folder) as entries:

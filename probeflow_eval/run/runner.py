@@ -22,6 +22,9 @@ from probeflow_eval.run.rundir import EPISODES, MANIFEST, RunDir, read_manifest,
 from probeflow_eval.run.video import FORMATS
 from probeflow_eval.run.worker import Worker, make_units
 
+#: the protocol whose runs get ``eval_info/`` (lerobot-eval's output) at the end of every ``evaluate``
+LEROBOT = "lerobot"
+
 
 class PreflightError(ValueError):
     """The setup cannot run one episode (refused before anything is written)."""
@@ -79,6 +82,8 @@ def evaluate(
                 "backend": backend,
             },
         )
+        if config.protocol == LEROBOT:  # beside the summary, as lerobot-eval writes it (report eval-info: any run)
+            run.write_eval_info()
         if interrupt.signum is not None:
             raise RunInterrupted(interrupt.signum, len(run.done), _total(config))
     errors = [r for r in run.records if r.is_error]

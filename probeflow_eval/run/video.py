@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from probeflow_eval.core._checks import is_int
-from probeflow_eval.core._io import make_dir, write_bytes
+from probeflow_eval.core._io import make_dir, plain_name, write_bytes
 from probeflow_eval.core.registry import Registry
 
 #: the folder of a run directory that ``run --videos`` writes into
@@ -67,11 +67,7 @@ def video_name(task: str, seed: int, episode: int, solver: str, success: bool, s
     """``TASK_seedS_epE_SOLVER_{success,failure}.SUFFIX``; the task and the solver's canonical spec in plain
     characters (``euler:n=10`` -> ``euler-n-10``)."""
     outcome = "success" if success else "failure"
-    return f"{_plain(task)}_seed{seed}_ep{episode}_{_plain(solver)}_{outcome}.{suffix}"
-
-
-def _plain(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", text).strip("-.") or "x"
+    return f"{plain_name(task)}_seed{seed}_ep{episode}_{plain_name(solver)}_{outcome}.{suffix}"
 
 
 # ------------------------------------------------------------------ encoders

@@ -48,7 +48,7 @@ def slots_policy(tmp_path_factory):
     root = tmp_path_factory.mktemp("slots")
     cli = CliRunner()
     res = cli.invoke(app, ["collect", "--suite", "slots", "--tasks", "two-slots", "--style", "slot_choice",
-                           "--episodes", "4", "--max-steps", "80", "--out", str(root / "demos")])  # fmt: skip
+                           "--episodes", "4", "--max-steps", "160", "--out", str(root / "demos")])  # fmt: skip
     assert res.exit_code == 0, res.output
     res = cli.invoke(app, ["train", "--data", str(root / "demos"), "--out", str(root / "ckpt"), "--steps", "20",
                            "--batch-size", "32", "--width", "32", "--blocks", "1", "--no-progress"])  # fmt: skip

@@ -19,6 +19,8 @@ from probeflow_eval.run import RunConfig
 from probeflow_eval.run.episode import run_episode
 
 SLOT_X = slots.SLOT_CENTRES[1]
+#: steps per episode: the approach (~110 steps) and a few steps back
+BUDGET = 130
 
 
 class ThereAndBack:
@@ -42,13 +44,13 @@ class ThereAndBack:
 
 
 def _episode(terminate: bool) -> EpisodeRecord:
-    env = make_env("slots", "two-slots", terminate_on_success=terminate, max_episode_steps=80)
+    env = make_env("slots", "two-slots", terminate_on_success=terminate, max_episode_steps=BUDGET)
     return run_episode(env, ThereAndBack(), suite="slots", task="two-slots", seed=0, episode=3, solver="scripted")
 
 
 def test_an_episode_that_completes_the_task_then_undoes_it_succeeded_once_but_not_at_the_end():
     rec = _episode(terminate=False)
-    assert rec.env_steps == 80  # ran on to the budget
+    assert rec.env_steps == BUDGET  # ran on to the budget
     assert rec.success_once and rec.success and not rec.success_at_end
     # the reward of slots is 1 at every step spent past the goal line: a few, not zero and not all
     assert rec.max_reward == 1.0 and 1 <= rec.sum_reward <= 5 and rec.sum_reward == int(rec.sum_reward)
@@ -58,7 +60,7 @@ def test_an_episode_that_completes_the_task_then_undoes_it_succeeded_once_but_no
 
 def test_with_termination_on_success_the_episode_ends_there_and_both_semantics_agree():
     rec = _episode(terminate=True)
-    assert rec.env_steps < 80 and rec.success and rec.success_once and rec.success_at_end
+    assert rec.env_steps < BUDGET and rec.success and rec.success_once and rec.success_at_end
     assert rec.sum_reward == 1.0 == rec.max_reward  # the one step that completed it
 
 

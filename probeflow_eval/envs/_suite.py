@@ -58,10 +58,10 @@ def import_optional(module: str, *, extra: str) -> ModuleType:
 class Suite(abc.ABC):
     """A named set of tasks; ``make`` builds one task as a ``gymnasium.Env`` with the shared interface.
 
-    Subclasses implement ``tasks``, ``instruction`` and ``_make`` (the simulator adapter) and declare their
-    options as ``Options``; names, options and selections are checked here, once, and the shared wrappers
-    (``probeflow_eval.envs.wrappers``) are stacked here, so every suite rejects bad input and ends episodes the
-    same way.
+    Subclasses implement ``_make`` (the simulator adapter), declare their tasks as ``instructions`` (or override
+    ``tasks`` and ``instruction``) and their options as ``Options``; names, options and selections are checked
+    here, once, and the shared wrappers (``probeflow_eval.envs.wrappers``) are stacked here, so every suite
+    rejects bad input and ends episodes the same way.
     """
 
     name: ClassVar[str] = ""
@@ -70,14 +70,19 @@ class Suite(abc.ABC):
     #: seconds of simulated time per env step (a real-time run's control period, ``run --latency``); each
     #: suite's value is its simulator's, which its env adapter reads back from the sim as ``control_period_s``
     control_period_s: ClassVar[float] = 0.0
+    #: task -> instruction, for suites whose tasks are a fixed table (MetaWorld, robosuite's tasks, slots):
+    #: ``tasks`` and ``instruction`` are read from it; others (LIBERO) override both
+    instructions: ClassVar[dict[str, str]] = {}
+    #: the suite's own episode step limit (what ``max_episode_steps`` defaults to)
+    max_episode_steps: ClassVar[int] = 500
 
-    @abc.abstractmethod
     def tasks(self) -> list[str]:
         """Every task name, in the suite's canonical order."""
+        return list(self.instructions)
 
     def default_max_steps(self) -> int:
         """The suite's own episode step limit (what ``max_episode_steps`` defaults to)."""
-        return 500
+        return self.max_episode_steps
 
     def groups(self) -> dict[str, list[str]]:
         """Named task subsets (e.g. difficulty levels); none by default."""
@@ -88,9 +93,10 @@ class Suite(abc.ABC):
         (MetaWorld's difficulty levels); none by default."""
         return {}
 
-    @abc.abstractmethod
     def instruction(self, task: str) -> str:
         """The natural-language instruction a language-conditioned policy gets for ``task``."""
+        self.check_task(task)
+        return self.instructions[task]
 
     @abc.abstractmethod
     def _make(self, task: str, seed: int | None, options: Any) -> gymnasium.Env:

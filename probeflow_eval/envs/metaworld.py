@@ -129,19 +129,13 @@ class MetaWorldSuite(Suite):
     #: metaworld 3.1.1's SawyerXYZEnv steps ``frame_skip = 5`` MuJoCo substeps of ``model.opt.timestep = 2.5 ms``
     #: per action (``MetaWorldEnv.control_period_s`` reads both from the sim): 12.5 ms, 80 Hz
     control_period_s = 0.0125
-
-    def tasks(self) -> list[str]:
-        return list(INSTRUCTIONS)
+    instructions = INSTRUCTIONS
 
     def groups(self) -> dict[str, list[str]]:
         return {"mt10": list(MT10), "mt50": self.tasks(), **{k: list(v) for k, v in DIFFICULTY.items()}}
 
     def partition(self) -> dict[str, list[str]]:
         return {k: list(v) for k, v in DIFFICULTY.items()}
-
-    def instruction(self, task: str) -> str:
-        self.check_task(task)
-        return INSTRUCTIONS[task]
 
     def _make(self, task: str, seed: int | None, options: MetaWorldOptions) -> MetaWorldEnv:
         return MetaWorldEnv(task, options, seed=seed)

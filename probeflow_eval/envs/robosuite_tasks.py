@@ -32,16 +32,8 @@ class RobosuiteSuite(Suite):
     name = "robosuite_tasks"
     Options = RobosuiteOptions
     control_period_s = 0.05  #: ``control_freq=20`` below, LIBERO's rate
-
-    def tasks(self) -> list[str]:
-        return list(INSTRUCTIONS)
-
-    def default_max_steps(self) -> int:
-        return MAX_EPISODE_STEPS
-
-    def instruction(self, task: str) -> str:
-        self.check_task(task)
-        return INSTRUCTIONS[task]
+    instructions = INSTRUCTIONS
+    max_episode_steps = MAX_EPISODE_STEPS
 
     def _make(self, task: str, seed: int | None, options: RobosuiteOptions) -> RobosuiteTaskEnv:
         return RobosuiteTaskEnv(task, options, seed=seed)

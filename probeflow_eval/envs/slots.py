@@ -94,16 +94,8 @@ class SlotsSuite(Suite):
     Options = SlotsOptions
     #: a 20 Hz controller (LIBERO's rate): 1 m/s at full action
     control_period_s = 0.05
-
-    def tasks(self) -> list[str]:
-        return list(INSTRUCTIONS)
-
-    def default_max_steps(self) -> int:
-        return MAX_EPISODE_STEPS
-
-    def instruction(self, task: str) -> str:
-        self.check_task(task)
-        return INSTRUCTIONS[task]
+    instructions = INSTRUCTIONS
+    max_episode_steps = MAX_EPISODE_STEPS
 
     def _make(self, task: str, seed: int | None, options: SlotsOptions) -> SlotsEnv:
         return SlotsEnv(task, options, seed=seed)
